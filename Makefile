@@ -1,0 +1,37 @@
+# Every target makes its own virtual environment on first use.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+# A second environment checks the Blender-free core on NumPy 2.x (bpy 5.0.1 needs NumPy 1.26).
+VENV_NP2 := .venv-np2
+PY_NP2 := $(VENV_NP2)/bin/python
+DEMO_OUT ?= demo_output
+
+.PHONY: demo test test-core bench clean
+
+$(VENV)/.ready: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "bpy==5.0.1" "numpy<2" h5py scipy pytest
+	touch $@
+
+$(VENV_NP2)/.ready: pyproject.toml
+	test -x $(PY_NP2) || $(PYTHON) -m venv $(VENV_NP2)
+	$(PY_NP2) -m pip install -q --upgrade pip
+	$(PY_NP2) -m pip install -q "numpy>=2" scipy h5py pytest
+	touch $@
+
+demo: $(VENV)/.ready
+	$(PY) blender_scripts/demo.py --out $(DEMO_OUT)
+
+test: $(VENV)/.ready test-core
+	$(PY) -m pytest -q
+
+test-core: $(VENV_NP2)/.ready
+	$(PY_NP2) -m pytest -q -m "not blender_binary" tests/core
+
+bench: $(VENV)/.ready
+	$(PY) bench/run.py --out BENCHMARKS.md
+
+clean:
+	rm -rf $(VENV) $(VENV_NP2) $(DEMO_OUT) .pytest_cache

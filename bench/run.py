@@ -1,0 +1,155 @@
+"""``make bench``: speed and memory figures, each against a baseline measured in the same run.
+
+Writes the tables to BENCHMARKS.md (machine and date included) and prints them.
+"""
+import argparse
+import datetime
+import os
+import platform
+import subprocess
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "bench"))
+
+from baseline_lbs import TextbookLBS  # noqa: E402
+
+from densebody_addon.core import synthetic  # noqa: E402
+
+
+def median_time(func, min_reps=5, min_seconds=1.0):
+    func()
+    times, start = [], time.perf_counter()
+    while len(times) < min_reps or time.perf_counter() - start < min_seconds:
+        t = time.perf_counter()
+        func()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def peak_bytes(func):
+    tracemalloc.start()
+    func()
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak
+
+
+def lbs_figures(body):
+    """bodies/s of ours and of the baseline at batch 1, 64, 512, and the memory growth."""
+    model = body.model()
+    baseline = TextbookLBS(model)
+    rng = np.random.default_rng(0)
+    rows = []
+    for n in (1, 64, 512):
+        pose = (rng.normal(size=(n, 72)) * 0.3).astype(np.float32)
+        betas = rng.normal(size=(n, 10)).astype(np.float32)
+        ours = median_time(lambda: model.forward(pose, betas))
+        base = median_time(lambda: baseline.forward(pose, betas))
+        got = model.forward(pose, betas).vertices
+        assert np.abs(got - baseline.forward(pose, betas)[0]).max() < 1e-4
+        rows.append((n, n / ours, n / base))
+    mem = {}
+    for n in (64, 512):
+        pose = np.zeros((n, 72), np.float32)
+        model.forward(pose[:1])  # buffers are made once per model, not per call
+        mem[n] = peak_bytes(lambda: model.forward(pose, np.zeros((n, 10), np.float32)))
+    return {"rows": rows, "mem": mem, "numpy": np.__version__, "blas": blas_name(),
+            "nv": model.num_vertices}
+
+
+LBS_ENVS = [  # label, interpreter, extra environment
+    ("NumPy 1.26 (bpy venv)", os.path.join(ROOT, ".venv", "bin", "python"), {}),
+    ("NumPy 1.26, OPENBLAS_CORETYPE=SkylakeX", os.path.join(ROOT, ".venv", "bin", "python"),
+     {"OPENBLAS_CORETYPE": "SkylakeX"}),
+    ("NumPy 2.x (core venv)", os.path.join(ROOT, ".venv-np2", "bin", "python"), {}),
+]
+
+
+def lbs_section(body):
+    import json
+    results = []
+    for label, python, extra in LBS_ENVS:
+        if not os.path.exists(python):
+            continue
+        env = dict(os.environ, **extra)
+        out = subprocess.run([python, os.path.abspath(__file__), "--lbs-json"], env=env,
+                             capture_output=True, text=True, check=True)
+        results.append((label, json.loads(out.stdout.strip().splitlines()[-1])))
+    nv = results[0][1]["nv"]
+    lines = ["## LBS forward pass (float32, synthetic body of real size)", "",
+             f"{nv} vertices, 24 joints, 10 betas, 207 pose correctives. Median of repeated "
+             "runs. Baseline: the textbook NumPy port of smplx's `lbs` (einsum for blend shapes "
+             "and skinning), same process, same inputs. Each environment is its own process.", "",
+             "| environment | batch | ours (bodies/s) | textbook NumPy (bodies/s) | speed-up |",
+             "|---|---:|---:|---:|---:|"]
+    for label, res in results:
+        for n, ours, base in res["rows"]:
+            lines.append(f"| {label} ({res['blas']}) | {n} | {ours:,.0f} | {base:,.0f} | "
+                         f"{ours / base:.1f}x |")
+    lines.append("")
+    for label, res in results:
+        mem = {int(k): v for k, v in res["mem"].items()}
+        per_body = (mem[512] - mem[64]) / (512 - 64)
+        lines.append(f"- memory, {label}: peak traced per call {mem[64] / 1e6:.1f} MB at batch 64, "
+                     f"{mem[512] / 1e6:.1f} MB at 512: {per_body / 1e3:.0f} kB per body "
+                     f"({per_body / (nv * 12):.1f}x its {nv * 12 / 1e3:.0f} kB of output), linear.")
+    best = max(res["rows"][1][1] for _, res in results)
+    lines += ["", f"Goal: >= 4,000 bodies/s at batch 64. Best environment: {best:,.0f} bodies/s "
+              f"({'met' if best >= 4000 else 'NOT met'})."]
+    return lines
+
+
+def blas_name():
+    try:  # NumPy >= 1.26
+        info = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        return f"{info['name']} {info.get('version', '')}".strip()
+    except Exception:
+        return "BLAS unknown"
+
+
+def machine():
+    cpu = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next(l.split(":", 1)[1].strip() for l in fh if l.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+SECTIONS = {"lbs": lbs_section}
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--only", nargs="*", choices=sorted(SECTIONS))
+    parser.add_argument("--lbs-json", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    body = synthetic.make_body(seed=0)
+    if args.lbs_json:
+        import json
+        print(json.dumps(lbs_figures(body)))
+        return
+    lines = ["# Benchmarks", "", f"Machine: {machine()}.",
+             f"Date: {datetime.date.today().isoformat()}. Produced by `make bench`.", ""]
+    for name in args.only or SECTIONS:
+        section = SECTIONS[name](body)
+        print("\n".join(section), flush=True)
+        lines += section + [""]
+    if args.out:
+        notes = os.path.join(ROOT, "bench", "NOTES.md")
+        if os.path.exists(notes):
+            lines += open(notes).read().splitlines()
+        with open(args.out, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,22 @@
+"""Shared plumbing of the ``blender_scripts`` entry points (no ``bpy`` needed)."""
+from __future__ import annotations
+
+import sys
+
+EXIT_BAD_INPUT = 2
+
+
+def script_argv(argv=None) -> list:
+    """Arguments meant for the script, under ``python script.py ...`` and under
+    ``blender -b -P script.py -- ...`` (where Blender keeps everything before ``--``)."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:]
+
+
+def fail(message: str) -> "NoReturn":  # noqa: F821
+    """One line on stderr and exit status 2, the convention for bad input."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.stdout.flush()
+    sys.exit(EXIT_BAD_INPUT)

@@ -1,0 +1,100 @@
+import numpy as np
+import pytest
+
+from densebody_addon.core import pickles, smpl, synthetic
+
+
+@pytest.mark.parametrize("layout", ["basic", "hmr", "smplx", "own"])
+def test_every_layout_loads_the_same_model(model_files, small_body, layout):
+    m = smpl.load_model(model_files[layout])
+    np.testing.assert_array_equal(m.v_template, small_body.v_template)
+    np.testing.assert_array_equal(m.shapedirs, small_body.shapedirs)
+    np.testing.assert_array_equal(m.posedirs, small_body.posedirs)
+    np.testing.assert_array_equal(m.J_regressor, small_body.J_regressor)
+    np.testing.assert_array_equal(m.weights, small_body.weights)
+    np.testing.assert_array_equal(m.faces, small_body.faces)
+    np.testing.assert_array_equal(m.parents, smpl.SMPL_PARENTS)
+    assert ("cocoplus" in m.regressors) == (layout in ("hmr", "own"))
+
+
+def test_own_npz_has_no_pickles(model_files):
+    with np.load(model_files["own"], allow_pickle=False) as data:
+        assert data["format"] == smpl.NPZ_FORMAT
+        assert all(data[k].dtype != object for k in data.files)
+
+
+def _set(arr, index, value):
+    arr = arr.copy()
+    arr[index] = value
+    return arr
+
+
+def _write(tmp_path, data, name="bad.pkl"):
+    path = tmp_path / name
+    pickles.dump_py2(data, path)
+    return path
+
+
+def _good(body):
+    return {"v_template": body.v_template, "shapedirs": body.shapedirs,
+            "posedirs": body.posedirs, "J_regressor": pickles.SparseMatrix.from_dense(
+                body.J_regressor), "weights": body.weights,
+            "kintree_table": body.kintree_table, "f": body.faces}
+
+
+@pytest.mark.parametrize("key, change, expect", [
+    ("posedirs", None, "key 'posedirs': expected this key to be present"),
+    ("v_template", lambda a: a[:, :2], "key 'v_template': expected shape (V, 3)"),
+    ("shapedirs", lambda a: a[:-1], "key 'shapedirs': expected shape"),
+    ("weights", lambda a: np.where(np.arange(a.shape[0])[:, None] == 5, np.nan, a),
+     "key 'weights': expected finite values"),
+    ("J_regressor", lambda a: pickles.SparseMatrix.from_dense(1.5 * a.to_array()),
+     "key 'J_regressor': expected rows that sum to 1"),
+    ("kintree_table", lambda a: _set(a, (0, 3), 6), "key 'kintree_table': expected a tree"),
+    ("f", lambda a: a + 10 ** 6, "key 'f': expected vertex indices"),
+])
+def test_bad_model_files_name_file_key_and_problem(tmp_path, small_body, key, change, expect):
+    data = _good(small_body)
+    if change is None:
+        del data[key]
+    else:
+        data[key] = change(data[key])
+    path = _write(tmp_path, data)
+    with pytest.raises(smpl.ModelFileError) as err:
+        smpl.load_model(path)
+    assert str(path) in str(err.value)
+    assert expect in str(err.value)
+
+
+def test_missing_and_garbage_files(tmp_path):
+    with pytest.raises(smpl.ModelFileError, match="no such file"):
+        smpl.load_model(tmp_path / "nope.pkl")
+    junk = tmp_path / "junk.pkl"
+    junk.write_bytes(b"this is not a pickle")
+    with pytest.raises(smpl.ModelFileError, match="junk.pkl"):
+        smpl.load_model(junk)
+
+
+def test_transposed_regressors_are_accepted(tmp_path, small_body):
+    data = _good(small_body)
+    data["J_regressor"] = small_body.J_regressor.T.copy()
+    data["cocoplus_regressor"] = small_body.cocoplus_regressor.T.copy()
+    m = smpl.load_model(_write(tmp_path, data))
+    np.testing.assert_array_equal(m.J_regressor, small_body.J_regressor)
+    assert m.regressor("lsp").shape == (14, small_body.v_template.shape[0])
+
+
+def test_regressors(small_model, rng):
+    out = small_model.forward(rng.normal(size=(3, 72)) * 0.2)
+    nv = small_model.num_vertices
+    assert small_model.regress(out.vertices, "lsp").shape == (3, 14, 3)
+    assert small_model.regress(out.vertices, "cocoplus").shape == (3, 19, 3)
+    smpl_joints = small_model.regress(out.vertices, "smpl")
+    assert smpl_joints.shape == (3, 24, 3)
+    np.testing.assert_allclose(small_model.regress(out.vertices, "lsp"),
+                               small_model.regress(out.vertices, "cocoplus")[:, :14])
+    # the LSP rows of the synthetic regressor sit on SMPL joints (R ankle = 8, L wrist = 20...)
+    np.testing.assert_allclose(small_model.regress(out.vertices, "lsp")[:, [0, 11, 12]],
+                               smpl_joints[:, [8, 20, 12]], atol=1e-5)
+    with pytest.raises(KeyError, match="no 'h36m' regressor"):
+        small_model.regress(np.zeros((nv, 3)), "h36m")
