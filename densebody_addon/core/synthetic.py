@@ -473,7 +473,8 @@ def make_body(seed: int = 0, resolution: float = 1.0, uv_gap: float = 0.004) -> 
 
     # Texcoords: the distinct (vertex, uv) pairs, sorted by vertex, then u, then v.
     corner_v = np.concatenate(polygons)
-    corner_t = np.concatenate(corner_uv).astype(np.float32)
+    # UVs on a 1e-6 grid: the float32 values survive OBJ's six decimals exactly.
+    corner_t = np.round(np.concatenate(corner_uv), 6).astype(np.float32)
     keys = np.rec.fromarrays([corner_v, corner_t[:, 0], corner_t[:, 1]])
     uniq, inverse = np.unique(keys, return_inverse=True)
     texcoords = np.stack([uniq["f1"], uniq["f2"]], axis=1).astype(np.float32)

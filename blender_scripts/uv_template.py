@@ -1,0 +1,81 @@
+"""Build a UV template (v/vt maps) from a mesh with a UV layer: FBX, OBJ or .blend.
+
+    python blender_scripts/uv_template.py --mesh basicModel_m.fbx --smpl model.pkl --out t.npz
+    blender -b -P blender_scripts/uv_template.py -- --mesh body.obj --out t.npz
+
+Works for any mesh with a UV layer (SMPL, custom layouts, other bodies). With --smpl, the
+vertex order is checked against the model and the triangles are the model's own.
+Bad input: one line on stderr naming the file and the problem, exit status 2, no output.
+"""
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from densebody_addon.cli_util import fail, script_argv  # noqa: E402
+
+
+def format_report(report) -> str:
+    mesh, tpl = report["mesh"], report["template"]
+    lines = [f"mesh       {mesh['source']}: object '{mesh['object']}'"
+             f"{', armature ' + repr(mesh['armature']) if mesh['armature'] else ''}",
+             f"           imported: {', '.join(mesh['objects'])}",
+             f"           {mesh['vertices']} vertices, {mesh['polygons']} polygons "
+             f"(sizes {mesh['polygon_sizes']}), UV layer '{mesh['uv_layer']}' of "
+             f"{mesh['uv_layers']}",
+             f"           {mesh['shape_keys']} shape keys {mesh['shape_key_names']}",
+             f"           {mesh['bones']} bones {mesh['bone_names']}, "
+             f"{mesh['vertex_groups']} vertex groups"]
+    if "model_fit" in report:
+        fit = report["model_fit"]
+        lines.append(f"model fit  scale {fit['scale']:.6g}, residual max {fit['residual_max']:.3g} "
+                     f"rms {fit['residual_rms']:.3g} (model height {fit['model_height']:.3g}): "
+                     "vertex order matches")
+        lines.append(f"           unmatched model triangles: {len(report['unmatched_model_triangles'])}")
+    lines += [f"template   v {tpl['vertices']}, vt {tpl['uv_vertices']}, faces {tpl['faces']}, "
+              f"seam vertices {tpl['seam_vertices']}, charts {tpl['charts']}",
+              f"           UV area used {tpl['uv_area_used']:.1%}, overlapping UV triangles "
+              f"{tpl['overlapping_uv_triangles']}, flipped {tpl['flipped_uv_triangles']}, "
+              f"degenerate {tpl['degenerate_uv_triangles']}, UVs outside [0,1] "
+              f"{tpl['uvs_outside_unit_square']}, vertices without UV "
+              f"{tpl['vertices_without_uv']}"]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mesh", required=True, help=".fbx, .obj or .blend with a UV layer")
+    parser.add_argument("--smpl", help="SMPL model file (.pkl/.npz) to check the vertex order "
+                                       "against and take the triangles from")
+    parser.add_argument("--out", required=True, help="template .npz to write")
+    parser.add_argument("--object", help="mesh object to use (default: found by structure)")
+    parser.add_argument("--uv-layer", help="UV layer to use (default: the active render one)")
+    parser.add_argument("--allow-unmatched", action="store_true",
+                        help="leave out model triangles that no polygon contains")
+    parser.add_argument("--json", help="also write the report as JSON here")
+    args = parser.parse_args(script_argv(argv))
+    try:
+        import bpy  # noqa: F401
+    except ImportError:
+        fail("needs Blender: run under `blender -b -P` or install the module (pip install "
+             "bpy==5.0.1)")
+    from densebody_addon.blender import importer, scene, template
+    from densebody_addon.core import smpl, uvmap
+    scene.reset_scene()
+    try:
+        tpl, report = template.template_from_file(args.mesh, args.smpl, args.object,
+                                                  args.uv_layer, args.allow_unmatched)
+        tpl.save(args.out)
+    except (importer.MeshImportError, uvmap.TemplateError, smpl.ModelFileError) as exc:
+        fail(str(exc))
+    print(format_report(report))
+    print(f"wrote      {args.out}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(report, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

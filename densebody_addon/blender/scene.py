@@ -1,0 +1,108 @@
+"""Building SMPL-structured Blender objects from arrays (the synthetic body, posed meshes)."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from ..core.smpl import JOINT_NAMES
+
+# SMPL is y up, Blender z up: a +90 degree turn about x.
+SMPL_TO_BLENDER = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+
+
+def to_blender(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points) @ SMPL_TO_BLENDER.T
+
+
+def reset_scene():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def make_mesh_object(name, vertices, polygons, polygon_uvs=None, uv_name="UVMap"):
+    """A mesh object from vertices (V, 3) and polygons (lists of vertex ids).
+
+    polygon_uvs: per polygon, a (k, 2) array of corner UVs, in the polygon's corner order.
+    """
+    mesh = bpy.data.meshes.new(name)
+    sizes = np.array([len(p) for p in polygons])
+    mesh.vertices.add(len(vertices))
+    mesh.vertices.foreach_set("co", np.asarray(vertices, np.float32).ravel())
+    mesh.loops.add(int(sizes.sum()))
+    mesh.loops.foreach_set("vertex_index", np.concatenate(polygons).astype(np.int32))
+    mesh.polygons.add(len(polygons))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
+    mesh.polygons.foreach_set("loop_start", starts)
+    if bpy.app.version < (4, 0):  # read-only (derived from loop_start) since 4.0
+        mesh.polygons.foreach_set("loop_total", sizes.astype(np.int32))
+    if polygon_uvs is not None:
+        layer = mesh.uv_layers.new(name=uv_name)
+        layer.data.foreach_set("uv", np.concatenate(polygon_uvs).astype(np.float32).ravel())
+    mesh.update(calc_edges=True)
+    mesh.validate(clean_customdata=False)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def make_smpl_rig(body, mesh_name="m_avg"):
+    """Armature + skinned mesh + shape keys in the structure of the official SMPL FBX.
+
+    Bones ``<mesh>_root`` and ``<mesh>_<Joint>``, vertex groups holding the LBS weights, shape keys
+    ``Shape000``.. (betas) and ``Pose000``.. (pose correctives) relative to ``Basis``.
+    """
+    verts = to_blender(body.v_template)
+    obj = make_mesh_object(mesh_name, verts, body.polygons,
+                           [body.texcoords[t] for t in body.polygon_vt])
+    arm_data = bpy.data.armatures.new("Armature")
+    arm = bpy.data.objects.new("Armature", arm_data)
+    bpy.context.scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    joints = to_blender(body.joints)
+    root = arm_data.edit_bones.new(f"{mesh_name}_root")
+    root.head, root.tail = (0, 0, 0), (0, 0, 0.1)
+    bones = []
+    for j, name in enumerate(JOINT_NAMES):
+        bone = arm_data.edit_bones.new(f"{mesh_name}_{name}")
+        bone.head = joints[j]
+        children = [c for c in range(24) if body.parents[c] == j]
+        tail = joints[children].mean(0) if children else joints[j] + (0, 0, 0.05)
+        if np.linalg.norm(tail - joints[j]) < 1e-3:
+            tail = joints[j] + (0, 0, 0.05)
+        bone.tail = tail
+        bones.append(bone)
+    for j, bone in enumerate(bones):
+        bone.parent = root if body.parents[j] < 0 else bones[body.parents[j]]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for pose_bone in arm.pose.bones:
+        pose_bone.rotation_mode = "QUATERNION"
+    for j, name in enumerate(JOINT_NAMES):
+        group = obj.vertex_groups.new(name=f"{mesh_name}_{name}")
+        for value in np.unique(body.weights[:, j][body.weights[:, j] > 0]):
+            ids = np.flatnonzero(body.weights[:, j] == value).tolist()
+            group.add(ids, float(value), "REPLACE")
+    obj.parent = arm
+    mod = obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    obj.shape_key_add(name="Basis")
+    keys = [(f"Shape{k:03d}", body.shapedirs[:, :, k]) for k in range(body.shapedirs.shape[2])]
+    keys += [(f"Pose{k:03d}", body.posedirs[:, :, k]) for k in range(body.posedirs.shape[2])]
+    for name, disp in keys:
+        block = obj.shape_key_add(name=name, from_mix=False)
+        block.data.foreach_set("co", to_blender(body.v_template + disp).astype(np.float32).ravel())
+    return obj, arm
+
+
+def export_fbx(path, global_scale=1.0):
+    """Blender's own FBX exporter, keeping shape keys and the rest pose (no modifiers)."""
+    bpy.ops.export_scene.fbx(filepath=str(path), use_selection=False,
+                             object_types={"ARMATURE", "MESH"}, use_mesh_modifiers=False,
+                             add_leaf_bones=False, bake_anim=False, mesh_smooth_type="OFF",
+                             global_scale=global_scale, axis_forward="-Z", axis_up="Y")
+
+
+def write_synthetic_fbx(body, path, mesh_name="m_avg", global_scale=100.0):
+    """The synthetic body as an FBX in the official structure (in a fresh scene)."""
+    reset_scene()
+    make_smpl_rig(body, mesh_name)
+    export_fbx(path, global_scale)

@@ -1,0 +1,303 @@
+"""The UV template: which UV vertex (texcoord) belongs to which mesh vertex, per triangle.
+
+Conventions (version 1, used everywhere in this project)
+--------------------------------------------------------
+- **UV vertices** are the distinct ``(vertex, u, v)`` triples of the mesh's face corners,
+  ordered by vertex index, then ``u``, then ``v``. So ``vt_to_v`` is non-decreasing and the UV
+  vertices of vertex ``i`` are ``range(v_to_vt_offsets[i], v_to_vt_offsets[i + 1])``
+  (``v_to_vt`` returns that list). A vertex on a seam owns two or more UV vertices; each UV
+  vertex belongs to exactly one vertex.
+- **texcoords** are Blender/OBJ UVs: ``u`` to the right, ``v`` *up*, both in [0, 1].
+- **Images** are stored row-major with row 0 at the *top* (as PNG/EXR files and NumPy arrays
+  are). A texcoord maps to continuous pixel coordinates
+  ``col = u * W - 0.5``, ``row = (1 - v) * H - 0.5``: pixel ``(r, c)`` has its centre at
+  ``u = (c + 0.5) / W``, ``v = 1 - (r + 0.5) / H`` (Blender's bake uses the same centres).
+- **DenseBody** (Lotayou's densebody_pytorch) instead indexes ``(1 - v) * (H - 1)`` and
+  ``u * (W - 1)``, i.e. the corners of the unit square fall on pixel *centres*. To compare:
+  ``row_densebody = ((row + 0.5) / H) * (H - 1)`` and the same for columns;
+  :func:`uv_to_pixel` computes both.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
+           "fit_similarity", "uv_to_pixel", "file_sha256", "triangle_areas"]
+
+CONVENTION_VERSION = 1
+
+
+class TemplateError(ValueError):
+    """The mesh cannot give a UV template as asked; the message says why."""
+
+
+def uv_to_pixel(texcoords, size, convention="densebody_addon"):
+    """Continuous (row, col) of texcoords (T, 2) in an image of ``size`` (H or (H, W))."""
+    h, w = (size, size) if np.isscalar(size) else size
+    uv = np.asarray(texcoords, dtype=np.float64)
+    if convention == "densebody_addon":
+        return np.stack([(1.0 - uv[:, 1]) * h - 0.5, uv[:, 0] * w - 0.5], axis=1)
+    if convention == "densebody":
+        return np.stack([(1.0 - uv[:, 1]) * (h - 1), uv[:, 0] * (w - 1)], axis=1)
+    raise ValueError(f"unknown convention {convention!r}")
+
+
+def file_sha256(path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def triangle_areas(uv_tris: np.ndarray) -> np.ndarray:
+    """Signed areas (F,) of triangles (F, 3, 2); positive is counter-clockwise."""
+    e1 = uv_tris[:, 1] - uv_tris[:, 0]
+    e2 = uv_tris[:, 2] - uv_tris[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def fit_similarity(source: np.ndarray, target: np.ndarray):
+    """Scale s, rotation R (3, 3) and translation t minimising |s R source + t - target|.
+
+    Umeyama's closed form; returns ``(s, R, t, residuals (V,))`` with residuals in target units.
+    """
+    src, dst = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    u, sing, vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[-1] = -1
+    rot = u @ np.diag(d) @ vt
+    var = np.sum(a * a) / len(src)
+    scale = float(np.sum(sing * d) / var) if var > 0 else 1.0
+    trans = mu_d - scale * rot @ mu_s
+    residuals = np.linalg.norm(src @ rot.T * scale + trans - dst, axis=1)
+    return scale, rot, trans, residuals
+
+
+def _charts(vt_faces: np.ndarray, num_vt: int) -> np.ndarray:
+    """Chart id per triangle: connected components of triangles sharing a UV vertex."""
+    parent = np.arange(num_vt)
+
+    def find(x):
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    for a, b, c in vt_faces:
+        ra, rb, rc = find(a), find(b), find(c)
+        parent[rb] = ra
+        parent[find(rc)] = ra
+    roots = np.array([find(x) for x in range(num_vt)])
+    _, chart_of_vt = np.unique(roots, return_inverse=True)
+    return chart_of_vt[vt_faces[:, 0]]
+
+
+def _overlapping_triangles(uv_tris: np.ndarray, resolution: int = 1024) -> int:
+    """Triangles that strictly share a sample point with another, on a ``resolution`` grid."""
+    owner = np.full((resolution, resolution), -1, dtype=np.int64)
+    overlapping = set()
+    pts = uv_tris * resolution - 0.5
+    for t, p in enumerate(pts):
+        lo = np.maximum(np.ceil(p.min(0)).astype(int), 0)
+        hi = np.minimum(np.floor(p.max(0)).astype(int), resolution - 1)
+        if np.any(hi < lo):
+            continue
+        xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
+        q = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+        m = np.array([p[1] - p[0], p[2] - p[0]]).T
+        if abs(np.linalg.det(m)) < 1e-12:
+            continue
+        lam = np.linalg.solve(m, (q - p[0]).T)
+        inside = (lam[0] > 1e-7) & (lam[1] > 1e-7) & (lam.sum(0) < 1 - 1e-7)
+        cells = q[inside].astype(int)
+        prev = owner[cells[:, 1], cells[:, 0]]
+        clash = prev[prev >= 0]
+        if len(clash):
+            overlapping.add(t)
+            overlapping.update(clash.tolist())
+        owner[cells[:, 1], cells[:, 0]] = t
+    return len(overlapping)
+
+
+@dataclass
+class UVTemplate:
+    """v/vt maps of a UV layout; see the module docstring for the conventions."""
+
+    texcoords: np.ndarray          # (T, 2) float, in [0, 1]
+    vt_faces: np.ndarray           # (F, 3) int, into texcoords
+    faces: np.ndarray              # (F, 3) int, into vertices
+    vt_to_v: np.ndarray            # (T,) int
+    num_vertices: int
+    meta: dict = field(default_factory=dict)
+    lookups: dict = field(default_factory=dict)   # size -> lookup arrays (UV map issue)
+
+    @property
+    def v_to_vt_offsets(self) -> np.ndarray:
+        """(V + 1,) CSR offsets: UV vertices of vertex i are offsets[i]:offsets[i + 1]."""
+        return np.searchsorted(self.vt_to_v, np.arange(self.num_vertices + 1))
+
+    @property
+    def v_to_vt(self) -> list:
+        """Per vertex, the array of its UV vertex indices."""
+        off = self.v_to_vt_offsets
+        return [np.arange(off[i], off[i + 1]) for i in range(self.num_vertices)]
+
+    def report(self) -> dict:
+        """Counts a person checks before trusting a layout."""
+        counts = np.bincount(self.vt_to_v, minlength=self.num_vertices)
+        tris = self.texcoords[self.vt_faces].astype(np.float64)
+        areas = triangle_areas(tris)
+        charts = _charts(self.vt_faces, len(self.texcoords))
+        flipped = 0
+        for c in np.unique(charts):  # a chart's orientation is that of most of its area
+            a = areas[charts == c]
+            flipped += int(np.sum(a < 0) if a.sum() >= 0 else np.sum(a > 0))
+        outside = int(np.sum(np.any((self.texcoords < 0) | (self.texcoords > 1), axis=1)))
+        return {
+            "vertices": int(self.num_vertices), "uv_vertices": int(len(self.texcoords)),
+            "faces": int(len(self.faces)), "seam_vertices": int(np.sum(counts > 1)),
+            "vertices_without_uv": int(np.sum(counts == 0)),
+            "charts": int(len(np.unique(charts))),
+            "uv_area_used": float(np.abs(areas).sum()),
+            "flipped_uv_triangles": flipped, "degenerate_uv_triangles": int(np.sum(areas == 0)),
+            "overlapping_uv_triangles": _overlapping_triangles(tris),
+            "uvs_outside_unit_square": outside,
+        }
+
+    def save(self, path) -> None:
+        """Write the template (and any lookup tables) to ``path`` atomically."""
+        arrays = {"texcoords": self.texcoords, "vt_faces": self.vt_faces, "faces": self.faces,
+                  "vt_to_v": self.vt_to_v, "v_to_vt_offsets": self.v_to_vt_offsets,
+                  "meta": np.array(json.dumps(dict(self.meta, num_vertices=self.num_vertices,
+                                                   convention_version=CONVENTION_VERSION)))}
+        for size, table in self.lookups.items():
+            for key, value in table.items():
+                arrays[f"lookup{size}_{key}"] = value
+        path = os.fspath(path)
+        tmp = path + ".part.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path) -> "UVTemplate":
+        path = os.fspath(path)
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise TemplateError(f"{path}: not a UV template .npz ({exc})") from exc
+        with data:
+            missing = [k for k in ("texcoords", "vt_faces", "faces", "vt_to_v", "meta")
+                       if k not in data.files]
+            if missing:
+                raise TemplateError(f"{path}: not a UV template (missing keys {missing})")
+            meta = json.loads(str(data["meta"]))
+            if meta.get("convention_version") != CONVENTION_VERSION:
+                raise TemplateError(f"{path}: key 'meta': expected convention_version "
+                                    f"{CONVENTION_VERSION}, found {meta.get('convention_version')}")
+            lookups = {}
+            for key in data.files:
+                if key.startswith("lookup"):
+                    size, name = key[len("lookup"):].split("_", 1)
+                    lookups.setdefault(int(size), {})[name] = data[key]
+            return cls(data["texcoords"], data["vt_faces"].astype(np.int64),
+                       data["faces"].astype(np.int64), data["vt_to_v"].astype(np.int64),
+                       int(meta["num_vertices"]), meta, lookups)
+
+
+def _distinct_corners(corner_v: np.ndarray, corner_uv: np.ndarray):
+    """UV vertices of corners: (texcoords, vt_to_v, corner -> vt) in the documented order."""
+    uv = np.asarray(corner_uv, dtype=np.float32)
+    keys = np.rec.fromarrays([corner_v.astype(np.int64), uv[:, 0], uv[:, 1]])
+    uniq, inverse = np.unique(keys, return_inverse=True)
+    texcoords = np.stack([uniq["f1"], uniq["f2"]], axis=1).astype(np.float32)
+    return texcoords, uniq["f0"].astype(np.int64), inverse.reshape(-1)
+
+
+def build_template(num_vertices: int, loop_start: np.ndarray, loop_total: np.ndarray,
+                   corner_v: np.ndarray, corner_uv: np.ndarray, model_faces=None, meta=None):
+    """UV template of a polygon mesh.
+
+    loop_start, loop_total: (P,) polygon corner ranges; corner_v: (L,) vertex per corner;
+    corner_uv: (L, 2) UV per corner. With ``model_faces`` (F, 3) the triangles are exactly
+    those (each quad split along the model's diagonal); otherwise each polygon is fanned from
+    its first corner. Returns ``(template, unmatched)`` with the model triangles (indices) that
+    no polygon contains; those are left out of the template.
+    """
+    loop_start, loop_total = np.asarray(loop_start), np.asarray(loop_total)
+    corner_v = np.asarray(corner_v, dtype=np.int64)
+    texcoords, vt_to_v, corner_vt = _distinct_corners(corner_v, corner_uv)
+    if model_faces is None:
+        faces, vt_faces = [], []
+        for start, total in zip(loop_start, loop_total):
+            for k in range(1, total - 1):
+                idx = [start, start + k, start + k + 1]
+                faces.append(corner_v[idx])
+                vt_faces.append(corner_vt[idx])
+        faces = np.array(faces, dtype=np.int64).reshape(-1, 3)
+        vt_faces = np.array(vt_faces, dtype=np.int64).reshape(-1, 3)
+        unmatched = np.zeros(0, dtype=np.int64)
+    else:
+        faces, vt_faces, unmatched = _match_model_faces(
+            num_vertices, loop_start, loop_total, corner_v, corner_vt, np.asarray(model_faces))
+    template = UVTemplate(texcoords, vt_faces, faces, vt_to_v, int(num_vertices), dict(meta or {}))
+    return template, unmatched
+
+
+def _match_model_faces(num_vertices, loop_start, loop_total, corner_v, corner_vt, model_faces):
+    """Corner UV vertices of each model triangle from the polygon that contains it."""
+    poly_of_corner = np.repeat(np.arange(len(loop_start)), loop_total)
+    order = np.argsort(corner_v, kind="stable")
+    offsets = np.searchsorted(corner_v[order], np.arange(num_vertices + 1))
+    vt_faces = np.full(model_faces.shape, -1, dtype=np.int64)
+    for f, (a, b, c) in enumerate(model_faces):
+        corners_a = order[offsets[a]:offsets[a + 1]]
+        for ca in corners_a:
+            p = poly_of_corner[ca]
+            s, n = loop_start[p], loop_total[p]
+            verts = corner_v[s:s + n]
+            hit_b, hit_c = np.flatnonzero(verts == b), np.flatnonzero(verts == c)
+            if len(hit_b) and len(hit_c):
+                vt_faces[f] = (corner_vt[ca], corner_vt[s + hit_b[0]], corner_vt[s + hit_c[0]])
+                break
+    matched = np.all(vt_faces >= 0, axis=1)
+    return (model_faces[matched].astype(np.int64), vt_faces[matched],
+            np.flatnonzero(~matched))
+
+
+def check_vertex_order(vertices: np.ndarray, model_vertices: np.ndarray, source: str,
+                       model_source: str = "model", tolerance: float = 1e-3) -> dict:
+    """Check that a mesh is the model's template up to a similarity transform.
+
+    FBX units and axes differ from the model's, so scale, rotation and translation are fitted
+    first. ``tolerance`` is the largest allowed residual, relative to the model's height.
+    Returns the fit; raises :class:`TemplateError` when the counts or the order do not match.
+    """
+    nv, nm = len(vertices), len(model_vertices)
+    if nv != nm:
+        raise TemplateError(f"{source}: mesh has {nv} vertices, {model_source} has {nm}: "
+                            "not the same body")
+    scale, rot, trans, res = fit_similarity(vertices, model_vertices)
+    height = float(np.ptp(model_vertices, axis=0).max())
+    worst = float(res.max())
+    fit = {"scale": scale, "rotation": rot.tolist(), "translation": trans.tolist(),
+           "residual_max": worst, "residual_rms": float(np.sqrt(np.mean(res ** 2))),
+           "model_height": height}
+    if worst > tolerance * height:
+        far = int(np.sum(res > tolerance * height))
+        raise TemplateError(
+            f"{source}: vertex order does not match {model_source}: after the best similarity "
+            f"fit, {far} of {nv} vertices are off by up to {worst:.4g} (model units; allowed "
+            f"{tolerance * height:.3g}). The mesh's vertices are not in the model's order.")
+    return fit

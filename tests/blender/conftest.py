@@ -1,0 +1,53 @@
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from densebody_addon.blender import scene  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+BLENDER = shutil.which("blender")
+
+
+@pytest.fixture(autouse=True)
+def empty_scene():
+    scene.reset_scene()
+    yield
+
+
+@pytest.fixture(scope="session")
+def small_fbx(small_body, tmp_path_factory):
+    """The small synthetic body as an FBX in the official structure, plus its model file."""
+    d = tmp_path_factory.mktemp("fbx")
+    fbx = d / "basicModel_m_lbs_10_207_0_v1.0.2.fbx"
+    scene.write_synthetic_fbx(small_body, fbx)
+    model = d / "model.npz"
+    small_body.model().save_npz(model)
+    return fbx, model
+
+
+def run_script(name, *args, blender=False):
+    """Run a blender_scripts entry point as a user would; returns CompletedProcess."""
+    script = os.path.join(ROOT, "blender_scripts", name)
+    if blender:
+        cmd = [BLENDER, "-b", "--factory-startup", "-noaudio", "-P", script, "--", *map(str, args)]
+    else:
+        cmd = [sys.executable, script, *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def permuted_body(body, seed=0):
+    """The same body with its vertices in another order (as a wrongly converted file would be)."""
+    import dataclasses
+    perm = np.random.default_rng(seed).permutation(len(body.v_template))
+    new_id = np.empty_like(perm)
+    new_id[perm] = np.arange(len(perm))
+    return dataclasses.replace(body, v_template=body.v_template[perm],
+                               polygons=[new_id[p] for p in body.polygons],
+                               weights=body.weights[perm], shapedirs=body.shapedirs[perm],
+                               posedirs=body.posedirs[perm])
