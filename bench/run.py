@@ -123,7 +123,39 @@ def machine():
     return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
 
 
-SECTIONS = {"lbs": lbs_section}
+def template_section(body):
+    """FBX import and UV template of the real-size body, against Blender's bare FBX import."""
+    import tempfile
+    from densebody_addon.blender import importer, scene, template
+    with tempfile.TemporaryDirectory() as tmp:
+        fbx, model = os.path.join(tmp, "body.fbx"), os.path.join(tmp, "model.npz")
+        scene.write_synthetic_fbx(body, fbx)
+        body.model().save_npz(model)
+
+        def bare():
+            scene.reset_scene()
+            importer._run_importer(fbx, ".fbx")
+
+        def ours():
+            scene.reset_scene()
+            return template.template_from_file(fbx, model)
+
+        t_bare = median_time(bare, min_reps=3, min_seconds=0)
+        t_ours = median_time(ours, min_reps=3, min_seconds=0)
+        tpl = ours()[0]
+        t_report = median_time(tpl.report, min_reps=3, min_seconds=0)
+        size = os.path.getsize(fbx) / 1e6
+    return ["## FBX import and UV template (real-size synthetic body)", "",
+            f"FBX of {len(body.v_template)} vertices, 217 shape keys, 25 bones ({size:.0f} MB). "
+            "Median of 3 runs in a fresh scene each.", "",
+            "| step | seconds |", "|---|---:|",
+            f"| Blender's FBX importer alone (baseline) | {t_bare:.2f} |",
+            f"| ours: import + find body + model fit + template + report | {t_ours:.2f} |",
+            f"| of which the report (charts, overlaps at 1024^2) | {t_report:.2f} |", "",
+            f"Ours / bare import: {t_ours / t_bare:.2f}x. Goal: a few seconds at most."]
+
+
+SECTIONS = {"lbs": lbs_section, "template": template_section}
 
 
 def main():

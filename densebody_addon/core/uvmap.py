@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .raster import rasterize
+
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
            "fit_similarity", "uv_to_pixel", "file_sha256", "triangle_areas"]
 
@@ -85,50 +87,29 @@ def fit_similarity(source: np.ndarray, target: np.ndarray):
 
 def _charts(vt_faces: np.ndarray, num_vt: int) -> np.ndarray:
     """Chart id per triangle: connected components of triangles sharing a UV vertex."""
-    parent = np.arange(num_vt)
-
-    def find(x):
-        root = x
-        while parent[root] != root:
-            root = parent[root]
-        while parent[x] != root:
-            parent[x], x = root, parent[x]
-        return root
-
-    for a, b, c in vt_faces:
-        ra, rb, rc = find(a), find(b), find(c)
-        parent[rb] = ra
-        parent[find(rc)] = ra
-    roots = np.array([find(x) for x in range(num_vt)])
-    _, chart_of_vt = np.unique(roots, return_inverse=True)
-    return chart_of_vt[vt_faces[:, 0]]
+    label = np.arange(num_vt)
+    while True:
+        low = label[vt_faces].min(axis=1)
+        new = label.copy()
+        for k in range(3):
+            np.minimum.at(new, vt_faces[:, k], low)
+        new = new[new]  # pointer jumping
+        if np.array_equal(new, label):
+            break
+        label = new
+    return np.unique(label[vt_faces[:, 0]], return_inverse=True)[1].reshape(-1)
 
 
 def _overlapping_triangles(uv_tris: np.ndarray, resolution: int = 1024) -> int:
-    """Triangles that strictly share a sample point with another, on a ``resolution`` grid."""
-    owner = np.full((resolution, resolution), -1, dtype=np.int64)
-    overlapping = set()
-    pts = uv_tris * resolution - 0.5
-    for t, p in enumerate(pts):
-        lo = np.maximum(np.ceil(p.min(0)).astype(int), 0)
-        hi = np.minimum(np.floor(p.max(0)).astype(int), resolution - 1)
-        if np.any(hi < lo):
-            continue
-        xs, ys = np.meshgrid(np.arange(lo[0], hi[0] + 1), np.arange(lo[1], hi[1] + 1))
-        q = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-        m = np.array([p[1] - p[0], p[2] - p[0]]).T
-        if abs(np.linalg.det(m)) < 1e-12:
-            continue
-        lam = np.linalg.solve(m, (q - p[0]).T)
-        inside = (lam[0] > 1e-7) & (lam[1] > 1e-7) & (lam.sum(0) < 1 - 1e-7)
-        cells = q[inside].astype(int)
-        prev = owner[cells[:, 1], cells[:, 0]]
-        clash = prev[prev >= 0]
-        if len(clash):
-            overlapping.add(t)
-            overlapping.update(clash.tolist())
-        owner[cells[:, 1], cells[:, 0]] = t
-    return len(overlapping)
+    """Triangles that strictly contain a sample point another one also contains."""
+    pixel, face, _ = rasterize(uv_tris, resolution, eps=-1e-7)
+    order = np.argsort(pixel, kind="stable")
+    pixel, face = pixel[order], face[order]
+    shared = np.zeros(len(pixel), bool)
+    same = pixel[1:] == pixel[:-1]
+    shared[1:] |= same
+    shared[:-1] |= same
+    return int(len(np.unique(face[shared])))
 
 
 @dataclass
