@@ -46,33 +46,63 @@ def format_report(report) -> str:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mesh", required=True, help=".fbx, .obj or .blend with a UV layer")
+    parser.add_argument("--mesh", help=".fbx, .obj or .blend with a UV layer")
+    parser.add_argument("--template", help="existing template .npz to add lookup sizes to "
+                                           "(instead of --mesh)")
+    parser.add_argument("--size", type=int, nargs="*", default=[],
+                        help="bake pixel lookup tables at these image sizes (e.g. 256 512)")
+    parser.add_argument("--margin", type=int, default=4, help="margin in pixels (default 4)")
+    parser.add_argument("--margin-mode", choices=["extend", "densebody"], default="extend",
+                        help="extend: Blender's EXTEND bake margin; densebody: the seed "
+                             "note's 8-neighbour dilation")
     parser.add_argument("--smpl", help="SMPL model file (.pkl/.npz) to check the vertex order "
                                        "against and take the triangles from")
-    parser.add_argument("--out", required=True, help="template .npz to write")
+    parser.add_argument("--out", help="template .npz to write (default with --template: "
+                                      "the same file)")
     parser.add_argument("--object", help="mesh object to use (default: found by structure)")
     parser.add_argument("--uv-layer", help="UV layer to use (default: the active render one)")
     parser.add_argument("--allow-unmatched", action="store_true",
                         help="leave out model triangles that no polygon contains")
     parser.add_argument("--json", help="also write the report as JSON here")
     args = parser.parse_args(script_argv(argv))
+    if (args.mesh is None) == (args.template is None):
+        parser.error("give exactly one of --mesh or --template")
+    out = args.out or args.template
+    if out is None:
+        parser.error("--out is required with --mesh")
+    if any(s < 8 or s > 8192 for s in args.size):
+        parser.error("--size must be between 8 and 8192")
     try:
         import bpy  # noqa: F401
     except ImportError:
         fail("needs Blender: run under `blender -b -P` or install the module (pip install "
              "bpy==5.0.1)")
-    from densebody_addon.blender import importer, scene, template
+    from densebody_addon.blender import bake, importer, scene, template
     from densebody_addon.core import smpl, uvmap
     scene.reset_scene()
+    report = None
     try:
-        tpl, report = template.template_from_file(args.mesh, args.smpl, args.object,
-                                                  args.uv_layer, args.allow_unmatched)
-        tpl.save(args.out)
+        if args.template:
+            tpl = uvmap.UVTemplate.load(args.template)
+        else:
+            tpl, report = template.template_from_file(args.mesh, args.smpl, args.object,
+                                                      args.uv_layer, args.allow_unmatched)
+        for size in args.size:
+            table = bake.bake_lookup(tpl, size, args.margin, args.margin_mode)
+            tpl.add_lookup(table)
+        tpl.save(out)
     except (importer.MeshImportError, uvmap.TemplateError, smpl.ModelFileError) as exc:
         fail(str(exc))
-    print(format_report(report))
-    print(f"wrote      {args.out}")
-    if args.json:
+    if report is not None:
+        print(format_report(report))
+    for size in args.size:
+        table = tpl.lookups[size]
+        print(f"lookup     {size}x{size}: {len(table.pixel)} covered pixels "
+              f"({len(table.pixel) / size ** 2:.1%}), {len(table.margin_pixel)} margin pixels "
+              f"({table.margin_mode}, {table.margin} px), {int((~tpl.vertices_with_pixels(size)).sum())} "
+              f"vertices without a pixel of their own")
+    print(f"wrote      {out} (lookup sizes: {sorted(tpl.lookups) or 'none'})")
+    if args.json and report is not None:
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=1)
 

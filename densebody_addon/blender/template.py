@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from ..core import smpl
 from ..core.uvmap import TemplateError, build_template, check_vertex_order, file_sha256
 from . import importer
@@ -31,6 +33,7 @@ def template_from_file(mesh_path, smpl_path=None, object_name=None, uv_layer=Non
             "triangles": "model f" if smpl_path else "polygon fans from the first corner"}
     template, unmatched = build_template(len(mesh.vertices), mesh.loop_start, mesh.loop_total,
                                          mesh.corner_v, mesh.corner_uv, model_faces, meta)
+    template.rest_vertices = mesh.vertices.astype(np.float32)
     report["unmatched_model_triangles"] = unmatched.tolist()
     if len(unmatched) and not allow_unmatched:
         raise TemplateError(f"{mesh.source}: {len(unmatched)} triangles of {smpl_path} lie in no "

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .posmap import EncodedMaps, Lookup, LookupError_, encode, gather
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -122,7 +123,9 @@ class UVTemplate:
     vt_to_v: np.ndarray            # (T,) int
     num_vertices: int
     meta: dict = field(default_factory=dict)
-    lookups: dict = field(default_factory=dict)   # size -> lookup arrays (UV map issue)
+    lookups: dict = field(default_factory=dict)   # size -> posmap.Lookup
+    rest_vertices: np.ndarray = None   # (V, 3) rest mesh, any units (optional; helps lsq)
+    _resamplers: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def v_to_vt_offsets(self) -> np.ndarray:
@@ -161,10 +164,13 @@ class UVTemplate:
         """Write the template (and any lookup tables) to ``path`` atomically."""
         arrays = {"texcoords": self.texcoords, "vt_faces": self.vt_faces, "faces": self.faces,
                   "vt_to_v": self.vt_to_v, "v_to_vt_offsets": self.v_to_vt_offsets,
-                  "meta": np.array(json.dumps(dict(self.meta, num_vertices=self.num_vertices,
-                                                   convention_version=CONVENTION_VERSION)))}
+                  **({"rest_vertices": self.rest_vertices} if self.rest_vertices is not None
+                     else {}),
+                  "meta": np.array(json.dumps(dict(
+                      {k: v for k, v in self.meta.items() if k != "path"},
+                      num_vertices=self.num_vertices, convention_version=CONVENTION_VERSION)))}
         for size, table in self.lookups.items():
-            for key, value in table.items():
+            for key, value in table.to_arrays().items():
                 arrays[f"lookup{size}_{key}"] = value
         path = os.fspath(path)
         tmp = path + ".part.npz"
@@ -187,14 +193,104 @@ class UVTemplate:
             if meta.get("convention_version") != CONVENTION_VERSION:
                 raise TemplateError(f"{path}: key 'meta': expected convention_version "
                                     f"{CONVENTION_VERSION}, found {meta.get('convention_version')}")
-            lookups = {}
+            raw = {}
             for key in data.files:
                 if key.startswith("lookup"):
                     size, name = key[len("lookup"):].split("_", 1)
-                    lookups.setdefault(int(size), {})[name] = data[key]
-            return cls(data["texcoords"], data["vt_faces"].astype(np.int64),
+                    raw.setdefault(int(size), {})[name] = data[key]
+            lookups = {size: Lookup.from_arrays(size, arrays) for size, arrays in raw.items()}
+            tpl = cls(data["texcoords"], data["vt_faces"].astype(np.int64),
                        data["faces"].astype(np.int64), data["vt_to_v"].astype(np.int64),
-                       int(meta["num_vertices"]), meta, lookups)
+                       int(meta["num_vertices"]), meta, lookups,
+                       data["rest_vertices"] if "rest_vertices" in data.files else None)
+            tpl.meta["path"] = path
+            return tpl
+
+    # ---- lookup tables and maps -------------------------------------------------------
+    def lookup(self, size: int) -> Lookup:
+        """The lookup table of ``size``; a clear error (with the fix) when it was not baked."""
+        if size not in self.lookups:
+            where = self.meta.get("path", "template.npz")
+            raise LookupError_(
+                f"{where}: no lookup table for size {size} (has: {sorted(self.lookups) or 'none'}); "
+                f"add it with: python blender_scripts/uv_template.py --template {where} "
+                f"--size {size}")
+        return self.lookups[size]
+
+    def add_lookup(self, lookup: Lookup) -> None:
+        self.lookups[lookup.size] = lookup
+        self._resamplers = {k: v for k, v in self._resamplers.items() if k[0] != lookup.size}
+
+    def mask(self, size: int) -> np.ndarray:
+        return self.lookup(size).mask
+
+    def position_map(self, vertices, size: int = 256, encoding: str = "float",
+                     value_range=None, background: float = 0.0):
+        """UV position maps of vertices (V, 3) or (N, V, 3).
+
+        ``encoding="float"`` returns metric maps (H, W, 3) or (N, H, W, 3) float32 in the units
+        of the input. ``"bbox"`` / ``"range"`` return :class:`posmap.EncodedMaps` (values in
+        [0, 1] plus the offset and scale that decode them).
+        """
+        verts = np.asarray(vertices)
+        single = verts.ndim == 2
+        batch = verts[None] if single else verts
+        if batch.dtype != np.float64:
+            batch = batch.astype(np.float32, copy=False)
+        if batch.shape[1] != self.num_vertices:
+            raise ValueError(f"vertices have {batch.shape[1]} points; the template has "
+                             f"{self.num_vertices}")
+        table = self.lookup(size)
+        maps = gather(table, self.faces, batch, background)
+        if encoding == "float":
+            return maps[0] if single else maps
+        return encode(maps, table.mask, batch, encoding, value_range)
+
+    def resample(self, maps, size: int = None, method: str = "lsq", lam: float = None,
+                 iterations: int = 2):
+        """Per-vertex positions (N, V, 3) (or (V, 3) for one map) from position maps.
+
+        maps: metric maps (H, W, 3) / (N, H, W, 3) or :class:`posmap.EncodedMaps`.
+        ``lam`` (lsq): weight of the smoothness term; by default 1e-6 for float and 16-bit maps
+        and 0.1 for 8-bit ones (more smoothing against quantisation noise). ``iterations`` (lsq):
+        rounds that carry the rest shape's local detail into vertices without data (needs
+        ``rest_vertices`` in the template).
+        """
+        from . import resample as rs
+        bits = None
+        if isinstance(maps, EncodedMaps):
+            bits = maps.bits
+            maps = maps.decode()
+        if lam is None:
+            lam = 0.1 if bits is not None and bits <= 8 else 1e-6
+        m = np.asarray(maps)
+        single = m.ndim == 3
+        m = m[None] if single else m
+        size = m.shape[1] if size is None else size
+        if m.shape[1:3] != (size, size):
+            raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
+        if method == "lsq":
+            key = (size, lam)
+            if key not in self._resamplers:
+                self._resamplers[key] = rs.LeastSquaresResampler(
+                    self.lookup(size), self.faces, self.num_vertices, lam, self.rest_vertices)
+            out = self._resamplers[key](m, iterations)
+        elif method == "bilinear":
+            out = rs.resample_bilinear(m, self.texcoords, self.vt_to_v, self.num_vertices)
+        elif method == "densebody":
+            out = rs.resample_densebody(m, self.lookup(size).mask, self.texcoords, self.vt_to_v,
+                                        self.num_vertices)
+        else:
+            raise ValueError(f"unknown method {method!r} (one of {rs.METHODS})")
+        return out[0] if single else out
+
+    def vertices_with_pixels(self, size: int) -> np.ndarray:
+        """(V,) bool: vertices with a covered pixel of their own at ``size``."""
+        table = self.lookup(size)
+        own = np.zeros(self.num_vertices, bool)
+        corners = self.faces[table.face]
+        own[corners[table.bary > 0]] = True
+        return own
 
 
 def _distinct_corners(corner_v: np.ndarray, corner_uv: np.ndarray):

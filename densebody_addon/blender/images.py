@@ -1,0 +1,126 @@
+"""Image files through Blender's image API: PNG 8/16-bit, OpenEXR (float), plus .npy.
+
+Arrays are (H, W, 3) in the project's convention (row 0 at the top); Blender stores rows
+bottom-up, so rows are flipped on the way in and out. Images are tagged ``Non-Color`` so no
+colour management touches the data.
+"""
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+
+FORMATS = {".png": "PNG", ".exr": "OPEN_EXR"}
+
+
+def _format_of(path):
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in FORMATS and ext != ".npy":
+        raise ValueError(f"{path}: unsupported image type '{ext}' (expected .png, .exr or .npy)")
+    return ext
+
+
+def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
+    """Write rgb (H, W, 3); PNG values must be in [0, 1] (``bits`` 8 or 16); EXR is float32.
+
+    Written to a temporary name first and renamed, so a file is whole or absent.
+    """
+    path = os.fspath(path)
+    ext = _format_of(path)
+    rgb = np.asarray(rgb, np.float32)
+    tmp = path + ".part" + ext
+    if ext == ".npy":
+        np.save(tmp, rgb)
+        os.replace(tmp, path)
+        return
+    if ext == ".png" and bits not in (8, 16):
+        raise ValueError(f"PNG bit depth must be 8 or 16, not {bits}")
+    h, w, _ = rgb.shape
+    img = bpy.data.images.new("densebody_map", w, h, alpha=False,
+                              float_buffer=not (ext == ".png" and bits == 8))
+    img.colorspace_settings.name = "Non-Color"
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb[::-1]
+    img.pixels.foreach_set(rgba.ravel())
+    scene = bpy.context.scene
+    settings = scene.render.image_settings
+    settings.file_format = FORMATS[ext]
+    settings.color_mode = "RGB"
+    settings.color_depth = str(bits) if ext == ".png" else "32"
+    if ext == ".exr":
+        settings.exr_codec = "ZIP"
+    if hasattr(settings, "color_management"):
+        settings.color_management = "FOLLOW_SCENE"
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    scene.display_settings.display_device = "sRGB"
+    try:
+        img.save_render(tmp, scene=scene)
+    finally:
+        bpy.data.images.remove(img)
+    os.replace(tmp, path)
+
+
+def load_image(path) -> np.ndarray:
+    """Read an image written by :func:`save_image` (or any PNG/EXR) as (H, W, 3) float32."""
+    path = os.fspath(path)
+    ext = _format_of(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    if ext == ".npy":
+        return np.load(path, allow_pickle=False).astype(np.float32)
+    img = bpy.data.images.load(path, check_existing=False)
+    try:
+        img.colorspace_settings.name = "Non-Color"
+        w, h = img.size
+        px = np.empty(w * h * img.channels, np.float32)
+        img.pixels.foreach_get(px)
+        return px.reshape(h, w, img.channels)[::-1, :, :3].copy()
+    finally:
+        bpy.data.images.remove(img)
+
+
+def save_position_map(path, maps, index: int = 0, bits: int = 16) -> str:
+    """Write one position map, and beside it (``<path>.json``) what decodes it to metres.
+
+    maps: an ``EncodedMaps`` (PNG needs encoded values in [0, 1]) or metric float maps
+    (N, S, S, 3) / (S, S, 3) for .exr and .npy. Returns the sidecar's path.
+    """
+    import json
+    from ..core.posmap import EncodedMaps
+    path = os.fspath(path)
+    ext = _format_of(path)
+    if isinstance(maps, EncodedMaps):
+        rgb = maps.maps[index]
+        info = {"encoding": maps.encoding, "offset": maps.offset[index].tolist(),
+                "scale": maps.scale[index].tolist()}
+    else:
+        if ext == ".png":
+            raise ValueError(f"{path}: PNG holds values in [0, 1]; encode the maps first "
+                             "(encoding='bbox' or 'range')")
+        arr = np.asarray(maps)
+        rgb = arr[index] if arr.ndim == 4 else arr
+        info = {"encoding": "float", "offset": [0.0] * 3, "scale": [1.0] * 3}
+    info["bits"] = bits if ext == ".png" else None
+    info["decode"] = "x = offset + value * scale on pixels of the template's mask"
+    save_image(path, rgb, bits)
+    sidecar = path + ".json"
+    with open(sidecar + ".part", "w") as fh:
+        json.dump(info, fh, indent=1)
+    os.replace(sidecar + ".part", sidecar)
+    return sidecar
+
+
+def load_position_map(path, mask: np.ndarray):
+    """Read a map written by :func:`save_position_map` as an ``EncodedMaps`` of one map."""
+    import json
+    from ..core.posmap import EncodedMaps
+    path = os.fspath(path)
+    with open(path + ".json") as fh:
+        info = json.load(fh)
+    rgb = load_image(path)
+    return EncodedMaps(rgb[None], np.array([info["offset"]]), np.array([info["scale"]]),
+                       info["encoding"], mask, info.get("bits"))

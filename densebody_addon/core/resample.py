@@ -1,0 +1,236 @@
+"""From UV maps back to per-vertex values.
+
+- ``lsq``: the map is ``rows @ X`` (see :func:`posmap.pixel_rows`), so X is the least-squares
+  solution over all pixels with a value, plus ``lam * |L X|^2`` with L the mesh's umbrella
+  Laplacian. ``lam`` is tiny: where pixels determine a vertex the data win (exact on float maps);
+  where a vertex has no pixel of its own it is filled smoothly from its neighbours. The normal
+  matrix is factorised once per (template, size, lam) and reused (scipy, imported here only).
+- ``bilinear``: sample at each UV vertex, average over a vertex's UV vertices (DecoMR's way).
+- ``densebody``: the seed note's lookup: the filled pixels around each UV vertex, averaged.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .posmap import Lookup, pixel_rows
+from .uvmap import uv_to_pixel
+
+__all__ = ["LeastSquaresResampler", "resample_bilinear", "resample_densebody", "METHODS"]
+
+METHODS = ("lsq", "bilinear", "densebody")
+
+
+def _per_vertex_mean(values_vt: np.ndarray, vt_to_v: np.ndarray, num_vertices: int):
+    """(N, T, C) UV-vertex values -> (N, V, C) means over each vertex's UV vertices."""
+    counts = np.bincount(vt_to_v, minlength=num_vertices).astype(values_vt.dtype)
+    out = np.zeros((values_vt.shape[0], num_vertices, values_vt.shape[2]), values_vt.dtype)
+    np.add.at(out, (slice(None), vt_to_v), values_vt)
+    return out / np.maximum(counts, 1)[None, :, None]
+
+
+def resample_bilinear(maps: np.ndarray, texcoords: np.ndarray, vt_to_v: np.ndarray,
+                      num_vertices: int) -> np.ndarray:
+    """maps (N, S, S, C) -> (N, V, C) by bilinear sampling at the texcoords."""
+    n, h, w, _ = maps.shape
+    rc = uv_to_pixel(texcoords, (h, w))
+    r0 = np.clip(np.floor(rc[:, 0]).astype(np.int64), 0, h - 2)
+    c0 = np.clip(np.floor(rc[:, 1]).astype(np.int64), 0, w - 2)
+    fr = np.clip(rc[:, 0] - r0, 0, 1)[None, :, None]
+    fc = np.clip(rc[:, 1] - c0, 0, 1)[None, :, None]
+    m = maps.astype(np.float64)
+    top = m[:, r0, c0] * (1 - fc) + m[:, r0, c0 + 1] * fc
+    bottom = m[:, r0 + 1, c0] * (1 - fc) + m[:, r0 + 1, c0 + 1] * fc
+    return _per_vertex_mean(top * (1 - fr) + bottom * fr, vt_to_v, num_vertices)
+
+
+def resample_densebody(maps: np.ndarray, mask: np.ndarray, texcoords: np.ndarray,
+                       vt_to_v: np.ndarray, num_vertices: int) -> np.ndarray:
+    """The seed note's resample: mean of the filled pixels in the 3x3 block at each UV vertex."""
+    n, h, w, ch = maps.shape
+    rc = np.rint(uv_to_pixel(texcoords, (h, w))).astype(np.int64)
+    total = np.zeros((n, len(texcoords), ch))
+    count = np.zeros(len(texcoords))
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            r = np.clip(rc[:, 0] + dr, 0, h - 1)
+            c = np.clip(rc[:, 1] + dc, 0, w - 1)
+            ok = mask[r, c]
+            total += maps[:, r, c].astype(np.float64) * ok[None, :, None]
+            count += ok
+    return _per_vertex_mean(total / np.maximum(count, 1)[None, :, None], vt_to_v, num_vertices)
+
+
+def umbrella_laplacian(faces: np.ndarray, num_vertices: int):
+    """(V, V) scipy CSR: x_i minus the mean of its edge neighbours."""
+    import scipy.sparse as sp
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = np.unique(np.sort(edges, axis=1), axis=0)
+    i, j = np.concatenate([edges[:, 0], edges[:, 1]]), np.concatenate([edges[:, 1], edges[:, 0]])
+    adj = sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(num_vertices, num_vertices))
+    degree = np.asarray(adj.sum(1)).ravel()
+    inv = sp.diags(1.0 / np.maximum(degree, 1))
+    return (sp.identity(num_vertices, format="csr") - inv @ adj).tocsr()
+
+
+def _inverse_transpose(m):
+    """(..., 3, 3) -> (inverse transpose, determinant), by cofactors (elementwise: fast for
+    many small matrices, where ``np.linalg`` loops over them one by one)."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    cof = np.empty_like(m)
+    cof[..., 0, 0] = e * i - f * h
+    cof[..., 0, 1] = f * g - d * i
+    cof[..., 0, 2] = d * h - e * g
+    cof[..., 1, 0] = c * h - b * i
+    cof[..., 1, 1] = a * i - c * g
+    cof[..., 1, 2] = b * g - a * h
+    cof[..., 2, 0] = b * f - c * e
+    cof[..., 2, 1] = c * d - a * f
+    cof[..., 2, 2] = a * e - b * d
+    det = a * cof[..., 0, 0] + b * cof[..., 0, 1] + c * cof[..., 0, 2]
+    safe = np.where(np.abs(det) < 1e-300, 1e-300, det)
+    return cof / safe[..., None, None], det
+
+
+class LeastSquaresResampler:
+    """Factorised ``(R^T R + lam' L^T L) X = R^T M + lam' L^T delta`` for one lookup.
+
+    ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``. Without rest vertices ``delta = 0``
+    (vertices without data are filled smoothly). With ``rest_vertices`` (V, 3) (any units),
+    ``delta`` is the rest shape's Laplacian coordinates turned and scaled like each vertex's
+    one-ring in the current estimate, re-estimated ``iterations`` times (as-rigid-as-possible
+    style), so vertices without data keep the local shape of the rest mesh. Only vertices the
+    data leave undetermined (and their neighbours) take part in that step; elsewhere the data
+    win anyway. The factorisation is made once and reused for every map and iteration.
+    """
+
+    def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,
+                 rest_vertices=None):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+        self.rows, self.pixels = pixel_rows(lookup, faces, num_vertices)
+        normal = (self.rows.T @ self.rows).tocsc()
+        self.lap = umbrella_laplacian(faces, num_vertices)
+        self.lam = lam * float(normal.diagonal().mean())
+        reg = (self.lap.T @ self.lap).tocsc()
+        system = (normal + self.lam * reg).tocsc()
+        self._system = system.tocsr()
+        self.rows_t = self.rows.T.tocsr()
+        self.lap_t = self.lap.T.tocsr()
+        self.factor = splu(system, permc_spec="MMD_ATA", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+        self.num_vertices = num_vertices
+        self.faces = np.asarray(faces)
+        covered = abs(self.rows[: len(lookup.pixel)])
+        self.own_pixels = np.asarray(covered.sum(axis=0)).ravel() > 0   # (V,) bool
+        # Determined vertices do not move when the regulariser's target moves.
+        probe = np.random.default_rng(0).normal(size=(num_vertices, 3))
+        moved = self.factor.solve(np.asfortranarray(self.lam * (reg @ probe)))
+        self.determined = np.linalg.norm(moved, axis=1) < 1e-4 * np.sqrt(3)
+        self.rest = None
+        if rest_vertices is not None:
+            self._prepare_rest(np.asarray(rest_vertices, np.float64), sp)
+
+    def _prepare_rest(self, rest, sp):
+        nv, faces = self.num_vertices, self.faces
+        edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        edges = np.unique(np.sort(edges, axis=1), axis=0)
+        ei = np.concatenate([edges[:, 0], edges[:, 1]])
+        ej = np.concatenate([edges[:, 1], edges[:, 0]])
+        undetermined = ~self.determined
+        active = undetermined.copy()
+        active[ei[undetermined[ej]]] = True
+        self.undetermined = np.flatnonzero(undetermined)
+        self.active = np.flatnonzero(active)
+        # Rotations are estimated per cluster: active vertices in one cell of a grid over the
+        # rest mesh (about 1/50 of its size), e.g. a finger tip, moving nearly rigidly.
+        cell = np.ptp(rest, axis=0).max() / 50.0
+        keys = np.floor(rest[self.active] / cell).astype(np.int64)
+        _, cluster = np.unique(keys, axis=0, return_inverse=True)
+        cluster = cluster.reshape(-1)
+        cluster_of = np.full(nv, -1)
+        cluster_of[self.active] = cluster
+        keep = active[ei]
+        self.edge_i, self.edge_j = ei[keep], ej[keep]
+        nc = int(cluster.max()) + 1 if len(cluster) else 0
+        self.cluster = cluster
+        self.cluster_edges = sp.csr_matrix(
+            (np.ones(len(self.edge_i)), (cluster_of[self.edge_i], np.arange(len(self.edge_i)))),
+            shape=(nc, len(self.edge_i)))
+        touching = np.flatnonzero(active[faces].any(axis=1))
+        self.normal_faces = faces[touching]
+        face_cluster = cluster_of[self.normal_faces]
+        ok = face_cluster >= 0
+        self.cluster_faces = sp.csr_matrix(
+            (np.ones(int(ok.sum())), (face_cluster[ok], np.nonzero(ok)[0])),
+            shape=(nc, len(touching)))
+        rest_edges = rest[self.edge_j] - rest[self.edge_i]                         # (E, 3)
+        # cov_c = sum over the cluster's edges of (x_j - x_i) rest_edge^T = sum_v x_v g_cv^T:
+        # one sparse (C, V) matrix per component of g.
+        ce = cluster_of[self.edge_i]
+        self.edge_cov = [sp.csr_matrix((np.concatenate([rest_edges[:, k], -rest_edges[:, k]]),
+                                        (np.concatenate([ce, ce]),
+                                         np.concatenate([self.edge_j, self.edge_i]))),
+                                       shape=(nc, nv)) for k in range(3)]
+        self.rest_normals = self._cluster_normals(rest[:, None])[:, 0]            # (C, 3)
+        self.rest_ring = self.cluster_edges @ np.sum(rest_edges ** 2, axis=1)      # (C,)
+        self.delta0 = (self.lap @ rest)[self.active]                               # (A, 3)
+        self.rest = rest
+        # Refinement rounds only change the right-hand side on active vertices, and only
+        # undetermined vertices move: a dense inverse of that block makes a round one product.
+        system_uu = self._system[self.undetermined][:, self.undetermined].toarray()
+        self.inverse_uu = np.linalg.inv(system_uu) if len(system_uu) else system_uu
+        self.lap_t_ua = self.lap_t[self.undetermined][:, self.active].tocsr()
+
+    def _cluster_normals(self, x):
+        """Mean unit normal (C, N, 3) of each cluster's faces; x: (V, N, 3)."""
+        f = self.normal_faces
+        fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])         # (F, N, 3)
+        cn = (self.cluster_faces @ fn.reshape(len(f), -1)).reshape(-1, x.shape[1], 3)
+        return cn / np.maximum(np.linalg.norm(cn, axis=2, keepdims=True), 1e-30)
+
+    def _rest_delta_now(self, x):
+        """Rest Laplacian coordinates of the active vertices, turned and scaled like their
+        clusters in x (V, N, 3). Returns (A, N, 3).
+
+        Per cluster: the rotation closest to the covariance of current vs rest edges (plus the
+        mean normals, so that it has full rank), by Newton's polar iteration; the scale from
+        the edges.
+        """
+        n = x.shape[1]
+        flat = x.reshape(len(x), -1)
+        ring = np.stack([(g @ flat).reshape(-1, n, 3) for g in self.edge_cov], axis=3)
+        weight = np.sqrt(np.sum(ring * ring, axis=(2, 3)))[..., None, None]
+        cov = ring + weight * (self._cluster_normals(x)[..., :, None]
+                               * self.rest_normals[:, None, None, :])
+        rot = cov / np.maximum(weight, 1e-30)
+        for _ in range(8):  # Newton's polar iteration with determinant scaling (Higham)
+            inv_t, det = _inverse_transpose(rot)
+            gamma = np.abs(det) ** (-1.0 / 3.0)
+            gamma = np.where(np.isfinite(gamma) & (gamma > 0), gamma, 1.0)[..., None, None]
+            rot = 0.5 * (gamma * rot + inv_t / gamma)
+        inv_t, det = _inverse_transpose(rot)
+        good = (det > 0) & (np.abs(inv_t - rot).max(axis=(2, 3)) < 1e-6)    # orthogonal
+        scale = np.einsum("cnij,cnij->cn", rot, ring) / np.maximum(self.rest_ring, 1e-30)[:, None]
+        turned = rot * np.where(good, scale, 0.0)[..., None, None]             # (C, N, 3, 3)
+        return np.einsum("anij,aj->ani", turned[self.cluster], self.delta0), good[self.cluster]
+
+    def _solve(self, rhs, n, ch):
+        return self.factor.solve(np.asfortranarray(rhs)).reshape(self.num_vertices, n, ch)
+
+    def __call__(self, maps: np.ndarray, iterations: int = 2) -> np.ndarray:
+        """maps (N, S, S, C) -> (N, V, C) float64."""
+        n, s, _, ch = maps.shape
+        flat = maps.reshape(n, s * s, ch)[:, self.pixels].astype(np.float64)   # (N, P, C)
+        base = self.rows_t @ flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
+        x = self._solve(base, n, ch)                                            # (V, N, C)
+        if self.rest is not None and ch == 3 and len(self.undetermined):
+            act, und = self.active, self.undetermined
+            for _ in range(iterations):
+                current = (self.lap[act] @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
+                turned, good = self._rest_delta_now(x)
+                change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
+                rhs = self.lam * (self.lap_t_ua @ change.reshape(len(act), -1))
+                x[und] += (self.inverse_uu @ rhs).reshape(len(und), n, ch)
+        return x.transpose(1, 0, 2)
