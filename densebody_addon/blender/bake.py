@@ -55,7 +55,7 @@ def set_float_attribute(obj, name, values, domain):
 
 def _emission_material(attribute, image, output="Color"):
     mat = bpy.data.materials.new(f"bake_{attribute}")
-    if hasattr(mat, "use_nodes") and not mat.use_nodes:
+    if bpy.app.version < (5, 0):  # node trees are always on from 5.0
         mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     nodes.clear()

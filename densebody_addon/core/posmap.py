@@ -92,8 +92,9 @@ def rasterized_lookup(texcoords, vt_faces, size: int, margin: int = 4,
                       mode: str = "extend") -> Lookup:
     """The lookup computed in NumPy instead of baked (no Blender needed).
 
-    Same pixel centres as Blender's bake; a centre exactly on an edge shared by two triangles
-    may be given to the other triangle (same position either way).
+    Pixel centres as documented; Cycles' bake samples about 0.002 px away from them (measured),
+    so weights differ from a baked table by that shift, and a centre on an edge shared by two
+    triangles may go to the other one. Use the baked table where Blender is available.
     """
     from .raster import rasterize
     pixel, face, bary = rasterize(np.asarray(texcoords)[vt_faces], size)
@@ -273,6 +274,11 @@ def encode(maps: np.ndarray, mask: np.ndarray, vertices: np.ndarray, encoding: s
         raise ValueError(f"unknown encoding {encoding!r} (float, bbox or range)")
     scale = np.maximum(np.asarray(hi, np.float64) - lo, 1e-12)
     enc = (maps - lo[:, None, None, :]) / scale[:, None, None, :]
+    outside = int(np.sum(np.any((enc < -1e-6) | (enc > 1 + 1e-6), axis=3)[:, mask]))
+    if outside:
+        import warnings
+        warnings.warn(f"{outside} pixels fall outside the value range {value_range!r} and are "
+                      "clipped; widen the range", RuntimeWarning, stacklevel=3)
     enc = np.clip(enc, 0, 1).astype(np.float32)
     enc[:, ~mask] = 0
     return EncodedMaps(enc, np.asarray(lo, np.float64), scale, encoding, mask)

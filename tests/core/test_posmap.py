@@ -1,0 +1,160 @@
+import numpy as np
+import pytest
+
+from densebody_addon.core import posmap, uvmap
+
+NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _template(body, sizes=(), margin=4, mode="extend"):
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    for s in sizes:
+        t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, s, margin, mode))
+    return t
+
+
+def _slow_margin(image, filled, passes, mode):
+    """The margin rules written as plain loops over pixels (the reference)."""
+    img, filled = image.copy(), filled.copy()
+    h, w = filled.shape
+    for _ in range(passes):
+        new = []
+        for r in range(h):
+            for c in range(w):
+                if filled[r, c]:
+                    continue
+                nbrs = [(r + dr, c + dc, 2 if 0 in (dr, dc) else 1) for dr, dc in NEIGHBOURS
+                        if 0 <= r + dr < h and 0 <= c + dc < w]
+                full = [(a, b, wt) for a, b, wt in nbrs if filled[a, b]]
+                if mode == "extend":
+                    take = any(wt == 2 for _, _, wt in full)
+                else:
+                    take = bool(full) and any(not filled[a, b] for a, b, _ in nbrs) or (
+                        bool(full) and len(nbrs) < 8)
+                if take:
+                    weights = [wt if mode == "extend" else 1 for _, _, wt in full]
+                    value = sum(wt * img[a, b] for (a, b, _), wt in zip(full, weights))
+                    new.append((r, c, value / sum(weights)))
+        for r, c, v in new:
+            img[r, c] = v
+            filled[r, c] = True
+    return img, filled
+
+
+@pytest.mark.parametrize("mode", ["extend", "densebody"])
+def test_margin_passes_follow_the_written_rules(mode, rng):
+    filled = rng.random((24, 24)) < 0.15
+    filled[8:14, 5:19] = True
+    image = rng.normal(size=(24, 24, 3)) * filled[..., None]
+    ref, ref_filled = _slow_margin(image, filled, 3, mode)
+    pix, nbr, coef, offsets = posmap.margin_passes(filled, 3, mode)
+    out = np.concatenate([image.reshape(-1, 3), np.zeros((1, 3))])
+    for a, b in zip(offsets[:-1], offsets[1:]):
+        idx = np.where(nbr[a:b] < 0, 24 * 24, nbr[a:b])
+        out[pix[a:b]] = np.einsum("mk,mkc->mc", coef[a:b], out[idx])
+    got_filled = filled.copy().reshape(-1)
+    got_filled[pix] = True
+    np.testing.assert_array_equal(got_filled.reshape(24, 24), ref_filled)
+    np.testing.assert_allclose(out[:-1].reshape(24, 24, 3), ref, atol=1e-6)
+
+
+def test_position_map_of_a_linear_field_is_exact_on_covered_pixels(small_body):
+    """Positions that are a linear function of the texcoords give that function at pixel centres."""
+    size = 64
+    t = _template(small_body, [size])
+    uv = np.zeros((t.num_vertices, 2))
+    uv[t.vt_to_v] = t.texcoords        # seam vertices: any of their UVs; check non-seam pixels
+    seam = np.bincount(t.vt_to_v, minlength=t.num_vertices) > 1
+    field = np.column_stack([uv, 2 * uv[:, 0] - uv[:, 1]]).astype(np.float64)
+    maps = t.position_map(field, size)
+    table = t.lookup(size)
+    ok = ~np.any(seam[t.faces[table.face]], axis=1)
+    r, c = np.divmod(table.pixel[ok], size)
+    centre = np.column_stack([(c + 0.5) / size, 1 - (r + 0.5) / size])
+    expect = np.column_stack([centre, 2 * centre[:, 0] - centre[:, 1]])
+    np.testing.assert_allclose(maps[r, c], expect, atol=1e-9)
+    assert maps.shape == (size, size, 3) and maps.dtype == np.float64
+    assert np.all(maps[~table.mask] == 0)
+
+
+def test_gather_equals_the_sparse_rows(small_body, small_model, rng):
+    size = 64
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(3, 72)) * 0.3).vertices
+    maps = t.position_map(verts, size)
+    assert maps.dtype == np.float32 and maps.shape == (3, size, size, 3)
+    rows, pixels = posmap.pixel_rows(t.lookup(size), t.faces, t.num_vertices)
+    for k in range(3):
+        np.testing.assert_allclose(maps[k].reshape(-1, 3)[pixels], rows @ verts[k], atol=2e-6)
+
+
+def test_encodings_keep_what_decodes_them(small_body, small_model, rng):
+    size = 64
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices.astype(np.float64)
+    metric = t.position_map(verts, size)
+    box = t.position_map(verts, size, encoding="bbox")
+    assert box.maps.min() >= 0 and box.maps.max() <= 1
+    np.testing.assert_allclose(box.offset, verts.min(1))
+    np.testing.assert_allclose(box.decode(), metric, atol=1e-6)
+    lo, hi = np.array([-2.0, -2.0, -2.0]), np.array([2.0, 2.0, 2.0])
+    fixed = t.position_map(verts, size, encoding="range", value_range=(lo, hi))
+    np.testing.assert_allclose(fixed.scale, np.tile(hi - lo, (2, 1)))
+    np.testing.assert_allclose(fixed.decode(), metric, atol=1e-6)
+    with pytest.raises(ValueError, match="value_range"):
+        t.position_map(verts, size, encoding="range")
+    with pytest.warns(RuntimeWarning, match="outside the value range"):
+        t.position_map(verts, size, encoding="range", value_range=(lo / 10, hi / 10))
+
+
+def test_missing_size_says_how_to_add_it(small_body, tmp_path):
+    t = _template(small_body, [32])
+    path = tmp_path / "t.npz"
+    t.save(path)
+    back = uvmap.UVTemplate.load(path)
+    assert sorted(back.lookups) == [32]
+    with pytest.raises(KeyError) as err:
+        back.position_map(small_body.v_template, 64)
+    assert "no lookup table for size 64" in str(err.value)
+    assert f"--template {path} --size 64" in str(err.value)
+    np.testing.assert_array_equal(back.lookup(32).pixel, t.lookup(32).pixel)
+    np.testing.assert_array_equal(back.rest_vertices, t.rest_vertices)
+
+
+def test_lsq_is_exact_where_the_data_determine_vertices(small_body, small_model, rng):
+    size = 128
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices.astype(np.float64)
+    maps = t.position_map(verts, size)
+    out = t.resample(maps, size, "lsq")
+    solver = t._resamplers[(size, 1e-6)]
+    err = np.linalg.norm(out - verts, axis=2)
+    assert solver.determined.mean() > 0.3
+    assert err[:, solver.determined].max() < 1e-5            # metres: float32 weights
+    # vertices with no data are recovered from their neighbours, not guessed
+    assert err[:, ~solver.determined].mean() < 1e-2
+    bilinear = np.linalg.norm(t.resample(maps, size, "bilinear") - verts, axis=2)
+    dense = np.linalg.norm(t.resample(maps, size, "densebody") - verts, axis=2)
+    assert err.mean() * 3 < bilinear.mean() and err.mean() * 3 < dense.mean()
+
+
+def test_refinement_recovers_rigidly_moved_regions(small_body, small_model, rng):
+    """Rounds that carry the rest shape into data-free vertices beat plain smoothing."""
+    size = 128
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices.astype(np.float64)
+    maps = t.position_map(verts, size)
+    plain = np.linalg.norm(t.resample(maps, size, iterations=0) - verts, axis=2).mean()
+    refined = np.linalg.norm(t.resample(maps, size, iterations=2) - verts, axis=2).mean()
+    assert refined < 0.6 * plain
+
+
+def test_resample_of_a_single_map_and_bad_sizes(small_body):
+    t = _template(small_body, [32])
+    single = t.position_map(small_body.v_template, 32)
+    assert t.resample(single, 32, "bilinear").shape == (t.num_vertices, 3)
+    with pytest.raises(ValueError, match="expected 64x64"):
+        t.resample(single, 64)
+    with pytest.raises(ValueError, match="unknown method"):
+        t.resample(single, 32, "nearest")
