@@ -155,7 +155,127 @@ def template_section(body):
             f"Ours / bare import: {t_ours / t_bare:.2f}x. Goal: a few seconds at most."]
 
 
-SECTIONS = {"lbs": lbs_section, "template": template_section}
+def _posed_frames(body, n, seed=0):
+    rng = np.random.default_rng(seed)
+    return body.model().forward(rng.normal(size=(n, 72)) * 0.35, rng.normal(size=(n, 10)),
+                                dtype=np.float64).vertices
+
+
+def _template_with_lookups(body, sizes):
+    from densebody_addon.blender import bake, scene
+    from densebody_addon.core import uvmap
+    scene.reset_scene()
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    for size in sizes:
+        t.add_lookup(bake.bake_lookup(t, size, margin=4))
+    return t
+
+
+def seed_solve_seconds_per_pixel(template, size, samples=60):
+    """The seed note's method: a 3x3 solve against every triangle for each pixel."""
+    tris = template.texcoords[template.vt_faces].astype(np.float64)
+    mats = np.concatenate([tris.transpose(0, 2, 1), np.ones((len(tris), 1, 3))], axis=1)
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for p in rng.integers(0, size * size, samples):
+        r, c = divmod(int(p), size)
+        target = np.array([(c + 0.5) / size, 1 - (r + 0.5) / size, 1.0])
+        with np.errstate(all="ignore"):
+            w = np.linalg.solve(mats, np.broadcast_to(target, (len(tris), 3))[..., None])
+        np.flatnonzero(np.all(w[..., 0] > 1e-10, axis=1))
+    return (time.perf_counter() - start) / samples
+
+
+def maps_speed_section(body):
+    from densebody_addon.blender import bake, scene
+    from densebody_addon.core import uvmap
+    scene.reset_scene()
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    t_lookup = median_time(lambda: bake.bake_lookup(t, 512, margin=4), min_reps=3,
+                           min_seconds=0)
+    per_pixel = seed_solve_seconds_per_pixel(t, 512)
+    seed_total = per_pixel * 512 * 512
+    t.add_lookup(bake.bake_lookup(t, 256, margin=4))
+    frames = _posed_frames(body, 64).astype(np.float32)
+    t_maps = median_time(lambda: t.position_map(frames, 256)) / 64
+    t_maps8 = median_time(lambda: t.position_map(frames[:8], 256)) / 8
+    t_maps1 = median_time(lambda: t.position_map(frames[0], 256))
+    t_bake = median_time(lambda: bake.bake_positions(t, frames[0], 256, margin=4),
+                         min_reps=3, min_seconds=0)
+    maps = t.position_map(frames, 256)
+    rows = [f"| lookup tables 512x512 (Blender bake + margin passes) | {t_lookup:.2f} s | "
+            f"seed per-pixel solve: {per_pixel * 1e3:.2f} ms/pixel x 512^2 = "
+            f"{seed_total / 60:.1f} min (extrapolated from 60 pixels) | "
+            f"{seed_total / t_lookup:,.0f}x |",
+            f"| position maps 256x256 float32, batch 8 | {1 / t_maps8:,.0f} maps/s | "
+            f"Blender bake of one frame: {1 / t_bake:.1f} maps/s | {t_bake / t_maps8:,.0f}x |",
+            f"| position maps 256x256 float32, batch 64 | {1 / t_maps:,.0f} maps/s | | |",
+            f"| position maps 256x256 float32, one map | {1 / t_maps1:,.0f} maps/s | | |"]
+    t.resample(maps[:2], 256)  # factorise once
+    for it in (0, 1, 2):
+        t_lsq = median_time(lambda: t.resample(maps, 256, iterations=it), min_reps=3) / 64
+        rows.append(f"| resample lsq, {it} refinement rounds{' (default)' if it == 1 else ''}, "
+                    f"batch 64 | {1 / t_lsq:,.0f} maps/s | | |")
+    t_bil = median_time(lambda: t.resample(maps, 256, "bilinear"), min_reps=3) / 64
+    t_db = median_time(lambda: t.resample(maps, 256, "densebody"), min_reps=3) / 64
+    rows.append(f"| resample bilinear / densebody, batch 64 | {1 / t_bil:,.0f} / "
+                f"{1 / t_db:,.0f} maps/s | | |")
+    t_setup = median_time(lambda: t.__class__.resample(
+        uvmap.UVTemplate(t.texcoords, t.vt_faces, t.faces, t.vt_to_v, t.num_vertices,
+                         lookups=dict(t.lookups), rest_vertices=t.rest_vertices),
+        maps[:1], 256), min_reps=3, min_seconds=0)
+    rows.append(f"| lsq set-up (factorisation, once per template and size) + 1 map | "
+                f"{t_setup:.2f} s | | |")
+    return ["## UV position maps: speed", "",
+            "Real-size synthetic body; posed frames; median of repeated runs. Position maps are "
+            "one sparse product (scipy's, single-threaded: one core) per chunk of 8 maps, "
+            "written pixel-major; batch 64 is slower per map because its 50 MB output no longer "
+            "fits the cache (see the notes).", "",
+            "| step | ours | baseline in the same run | ratio |", "|---|---:|---|---:|"] + rows + [
+            "", "Goals: lookup tables at 512 in <= 2 s; >= 1,000 maps/s; lsq >= 200 maps/s."]
+
+
+def accuracy_section(body):
+    from densebody_addon.core import uvmap  # noqa: F401
+    sizes = (128, 256, 512)
+    t = _template_with_lookups(body, sizes)
+    frames = _posed_frames(body, 4, seed=5)
+    lines = ["## Resample accuracy (map -> vertices), millimetres", "",
+             f"{len(frames)} posed and shaped frames of the real-size body. float: metric float32 "
+             "maps; png16 / png8: bbox-encoded maps quantised exactly as the PNG files are "
+             "(the file round trip is tested to reproduce it). `lsq` uses its defaults (1 "
+             "refinement round; lam 1e-6, 0.1 for 8-bit). 'determined': vertices the pixels "
+             "determine (the lsq solution does not move with the regulariser); "
+             "'no own pixel': vertices no covered pixel touches.", "",
+             "| size | encoding | method | mean | median | max | mean, determined | "
+             "mean, no own pixel |", "|---:|---|---|---:|---:|---:|---:|---:|"]
+    shares = []
+    for size in sizes:
+        enc = t.position_map(frames, size, encoding="bbox")
+        variants = {"float": t.position_map(frames.astype(np.float32), size),
+                    "png16": enc.quantized(16), "png8": enc.quantized(8)}
+        own = t.vertices_with_pixels(size)
+        t.resample(variants["float"][:1], size)
+        determined = t._resamplers[(size, 1e-6)].determined
+        shares.append((size, 1 - own.mean(), 1 - determined.mean()))
+        for name, maps in variants.items():
+            for method in ("lsq", "bilinear", "densebody"):
+                err = np.linalg.norm(t.resample(maps, size, method) - frames, axis=2) * 1000
+                lines.append(f"| {size} | {name} | {method} | {err.mean():.3f} | "
+                             f"{np.median(err):.3f} | {err.max():.1f} | "
+                             f"{err[:, determined].mean():.4f} | {err[:, ~own].mean():.2f} |")
+    lines += ["", "| size | vertices with no pixel of their own | vertices the data leave "
+              "undetermined |", "|---:|---:|---:|"]
+    lines += [f"| {s} | {a:.1%} | {b:.1%} |" for s, a, b in shares]
+    lines += ["", "Goals at 256: lsq float <= 0.01 mm (determined) and <= 1 mm (all); png16 "
+              "<= 0.1 / 1 mm; png8 <= 2 mm; each >= 3x better than densebody."]
+    return lines
+
+
+SECTIONS = {"lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
+            "accuracy": accuracy_section}
 
 
 def main():

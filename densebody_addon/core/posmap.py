@@ -169,32 +169,49 @@ def margin_passes(covered: np.ndarray, margin: int, mode: str = "extend"):
             np.array(offsets))
 
 
-def gather(lookup: Lookup, faces: np.ndarray, values: np.ndarray,
-           background: float = 0.0) -> np.ndarray:
+def gather(lookup: Lookup, faces: np.ndarray, values: np.ndarray, background: float = 0.0,
+           sparse=None) -> np.ndarray:
     """Maps of per-vertex values.
 
     faces (F, 3) vertex ids; values (N, V, C). Returns (N, S, S, C) in the dtype of ``values``
     (float32 stays float32); pixels outside coverage and margin hold ``background``.
+
+    The result is computed pixel-major, (S * S, N * C), and returned as a view of that shape
+    (N, S, S, C): no transpose is paid for (for N = 1 it is contiguous; use
+    ``np.ascontiguousarray`` on a batch to have each map contiguous). NumPy gathers whole rows
+    along the first axis far faster than along the others, and with ``sparse`` (the scipy
+    matrix of :func:`pixel_rows` and its pixels) the map is one sparse product.
     """
-    n, _, ch = values.shape
+    n, nv, ch = values.shape
     s = lookup.size
-    out = np.full((n, s * s + 1, ch), background, dtype=values.dtype)  # last row: "no pixel"
-    corner = faces[lookup.face]                                          # (P, 3)
-    bary = lookup.bary.astype(values.dtype)
-    acc = values[:, corner[:, 0]] * bary[None, :, 0, None]
-    for k in (1, 2):
-        acc += values[:, corner[:, k]] * bary[None, :, k, None]
-    out[:, lookup.pixel] = acc
-    nbr = np.where(lookup.margin_nbr < 0, s * s, lookup.margin_nbr)
-    coef = lookup.margin_coef.astype(values.dtype)
-    zero = np.zeros(ch, values.dtype)
-    out[:, s * s] = zero
-    for a, b in zip(lookup.margin_offsets[:-1], lookup.margin_offsets[1:]):
-        part = out[:, nbr[a:b, 0]] * coef[None, a:b, 0, None]
-        for k in range(1, 8):
-            part += out[:, nbr[a:b, k]] * coef[None, a:b, k, None]
-        out[:, lookup.margin_pixel[a:b]] = part
-    return out[:, :s * s].reshape(n, s, s, ch)
+    vals = np.ascontiguousarray(values.transpose(1, 0, 2)).reshape(nv, n * ch)   # (V, N*C)
+    out = np.empty((s * s + 1, n * ch), dtype=values.dtype)                  # last row: none
+    out[~np.append(lookup.mask.reshape(-1), True)] = background
+    out[s * s] = 0
+    if sparse is not None:
+        rows, pixels = sparse
+        for a in range(0, n, 8):  # chunks of maps keep the product's output in cache
+            cols = slice(a * ch, min(n, a + 8) * ch)
+            out[pixels, cols] = rows @ np.ascontiguousarray(vals[:, cols])
+    else:
+        corner = faces[lookup.face]                                          # (P, 3)
+        bary = lookup.bary.astype(values.dtype)
+        acc = vals[corner[:, 0]] * bary[:, 0, None]
+        for k in (1, 2):
+            part = vals[corner[:, k]]
+            part *= bary[:, k, None]
+            acc += part
+        out[lookup.pixel] = acc
+        nbr = np.where(lookup.margin_nbr < 0, s * s, lookup.margin_nbr)
+        coef = lookup.margin_coef.astype(values.dtype)
+        for a, b in zip(lookup.margin_offsets[:-1], lookup.margin_offsets[1:]):
+            mix = out[nbr[a:b, 0]] * coef[a:b, 0, None]
+            for k in range(1, 8):
+                part = out[nbr[a:b, k]]
+                part *= coef[a:b, k, None]
+                mix += part
+            out[lookup.margin_pixel[a:b]] = mix
+    return out[:s * s].reshape(s, s, n, ch).transpose(2, 0, 1, 3)
 
 
 def pixel_rows(lookup: Lookup, faces: np.ndarray, num_vertices: int):

@@ -178,9 +178,11 @@ class LeastSquaresResampler:
         self.delta0 = (self.lap @ rest)[self.active]                               # (A, 3)
         self.rest = rest
         # Refinement rounds only change the right-hand side on active vertices, and only
-        # undetermined vertices move: a dense inverse of that block makes a round one product.
-        system_uu = self._system[self.undetermined][:, self.undetermined].toarray()
-        self.inverse_uu = np.linalg.inv(system_uu) if len(system_uu) else system_uu
+        # undetermined vertices move: a round solves with the (small) block of those.
+        from scipy.sparse.linalg import splu
+        block = self._system[self.undetermined][:, self.undetermined].tocsc()
+        self.factor_uu = splu(block, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                              options={"SymmetricMode": True})
         self.lap_t_ua = self.lap_t[self.undetermined][:, self.active].tocsr()
 
     def _cluster_normals(self, x):
@@ -222,8 +224,9 @@ class LeastSquaresResampler:
     def __call__(self, maps: np.ndarray, iterations: int = 2) -> np.ndarray:
         """maps (N, S, S, C) -> (N, V, C) float64."""
         n, s, _, ch = maps.shape
-        flat = maps.reshape(n, s * s, ch)[:, self.pixels].astype(np.float64)   # (N, P, C)
-        base = self.rows_t @ flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
+        flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)       # (N, P, C)
+        flat = np.ascontiguousarray(flat.transpose(1, 0, 2), dtype=np.float64)
+        base = self.rows_t @ flat.reshape(len(self.pixels), n * ch)
         x = self._solve(base, n, ch)                                            # (V, N, C)
         if self.rest is not None and ch == 3 and len(self.undetermined):
             act, und = self.active, self.undetermined
@@ -232,5 +235,5 @@ class LeastSquaresResampler:
                 turned, good = self._rest_delta_now(x)
                 change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
                 rhs = self.lam * (self.lap_t_ua @ change.reshape(len(act), -1))
-                x[und] += (self.inverse_uu @ rhs).reshape(len(und), n, ch)
+                x[und] += self.factor_uu.solve(np.asfortranarray(rhs)).reshape(len(und), n, ch)
         return x.transpose(1, 0, 2)

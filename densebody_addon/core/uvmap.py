@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .posmap import EncodedMaps, Lookup, LookupError_, encode, gather
+from .posmap import EncodedMaps, Lookup, LookupError_, encode, gather, pixel_rows
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -219,7 +219,19 @@ class UVTemplate:
 
     def add_lookup(self, lookup: Lookup) -> None:
         self.lookups[lookup.size] = lookup
-        self._resamplers = {k: v for k, v in self._resamplers.items() if k[0] != lookup.size}
+        self._resamplers = {k: v for k, v in self._resamplers.items()
+                            if lookup.size not in k[:2]}
+
+    def _sparse_rows(self, size, dtype):
+        """scipy's matrix of the lookup (made once per size and dtype), or None without scipy."""
+        key = ("rows", size, np.dtype(dtype).name)
+        if key not in self._resamplers:
+            try:
+                rows, pixels = pixel_rows(self.lookup(size), self.faces, self.num_vertices)
+                self._resamplers[key] = (rows.astype(dtype).tocsr(), pixels)
+            except ImportError:
+                self._resamplers[key] = None
+        return self._resamplers[key]
 
     def mask(self, size: int) -> np.ndarray:
         return self.lookup(size).mask
@@ -241,7 +253,7 @@ class UVTemplate:
             raise ValueError(f"vertices have {batch.shape[1]} points; the template has "
                              f"{self.num_vertices}")
         table = self.lookup(size)
-        maps = gather(table, self.faces, batch, background)
+        maps = gather(table, self.faces, batch, background, self._sparse_rows(size, batch.dtype))
         if encoding == "float":
             return maps[0] if single else maps
         return encode(maps, table.mask, batch, encoding, value_range)
