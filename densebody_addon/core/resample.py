@@ -3,8 +3,9 @@
 - ``lsq``: the map is ``rows @ X`` (see :func:`posmap.pixel_rows`), so X is the least-squares
   solution over all pixels with a value, plus ``lam * |L X|^2`` with L the mesh's umbrella
   Laplacian. ``lam`` is tiny: where pixels determine a vertex the data win (exact on float maps);
-  where a vertex has no pixel of its own it is filled smoothly from its neighbours. The normal
-  matrix is factorised once per (template, size, lam) and reused (scipy, imported here only).
+  vertices the pixels leave undetermined are filled from their neighbours, then refined to the
+  rest mesh's local shape (:class:`LeastSquaresResampler`). The normal matrix is factorised once
+  per (template, size, lam) and reused (scipy, imported here only).
 - ``bilinear``: sample at each UV vertex, average over a vertex's UV vertices (DecoMR's way).
 - ``densebody``: the seed note's lookup: the filled pixels around each UV vertex, averaged.
 """
@@ -94,15 +95,16 @@ def _inverse_transpose(m):
 
 
 class LeastSquaresResampler:
-    """Factorised ``(R^T R + lam' L^T L) X = R^T M + lam' L^T delta`` for one lookup.
+    """Least squares over the pixels, ``(R^T R + lam' L^T L) X = R^T M``, for one lookup.
 
-    ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``. Without rest vertices ``delta = 0``
-    (vertices without data are filled smoothly). With ``rest_vertices`` (V, 3) (any units),
-    ``delta`` is the rest shape's Laplacian coordinates turned and scaled like each vertex's
-    one-ring in the current estimate, re-estimated ``iterations`` times (as-rigid-as-possible
-    style), so vertices without data keep the local shape of the rest mesh. Only vertices the
-    data leave undetermined (and their neighbours) take part in that step; elsewhere the data
-    win anyway. The factorisation is made once and reused for every map and iteration.
+    ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``; it only decides the vertices the
+    pixels leave undetermined (``self.determined`` tells which are not). With ``rest_vertices``
+    (V, 3) (any units), each refinement round then moves just the undetermined vertices by
+    ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes the Laplacian of the estimate
+    towards ``delta``, the rest mesh's Laplacian coordinates turned and scaled like their
+    cluster of the current estimate (as-rigid-as-possible style). So vertices without data take
+    the local shape of the rest mesh instead of being flattened. Both factorisations are made
+    once and reused for every map and round.
     """
 
     def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,
@@ -221,7 +223,7 @@ class LeastSquaresResampler:
     def _solve(self, rhs, n, ch):
         return self.factor.solve(np.asfortranarray(rhs)).reshape(self.num_vertices, n, ch)
 
-    def __call__(self, maps: np.ndarray, iterations: int = 2) -> np.ndarray:
+    def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
         """maps (N, S, S, C) -> (N, V, C) float64."""
         n, s, _, ch = maps.shape
         flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)       # (N, P, C)

@@ -259,7 +259,7 @@ class UVTemplate:
         return encode(maps, table.mask, batch, encoding, value_range)
 
     def resample(self, maps, size: int = None, method: str = "lsq", lam: float = None,
-                 iterations: int = 2):
+                 iterations: int = 1):
         """Per-vertex positions (N, V, 3) (or (V, 3) for one map) from position maps.
 
         maps: metric maps (H, W, 3) / (N, H, W, 3) or :class:`posmap.EncodedMaps`.
