@@ -53,20 +53,35 @@ def set_float_attribute(obj, name, values, domain):
     attr.data.foreach_set("value", np.asarray(values, np.float32))
 
 
-def _emission_material(attribute, image, output="Color"):
-    mat = bpy.data.materials.new(f"bake_{attribute}")
+def emission_material(name, source_type):
+    """A material whose surface emits the colour of one new node of ``source_type``.
+
+    Returns ``(material, source node, connect)``: set the source node up, then call
+    ``connect(output_name)`` to feed that output to the emission colour.
+    """
+    mat = bpy.data.materials.new(name)
     if bpy.app.version < (5, 0):  # node trees are always on from 5.0
         mat.use_nodes = True
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     nodes.clear()
-    attr = nodes.new("ShaderNodeAttribute")
-    attr.attribute_name = attribute
-    attr.attribute_type = "GEOMETRY"
+    source = nodes.new(source_type)
     emit = nodes.new("ShaderNodeEmission")
     emit.inputs["Strength"].default_value = 1.0
     out = nodes.new("ShaderNodeOutputMaterial")
-    links.new(attr.outputs[output], emit.inputs["Color"])
     links.new(emit.outputs["Emission"], out.inputs["Surface"])
+
+    def connect(output):
+        links.new(source.outputs[output], emit.inputs["Color"])
+
+    return mat, source, connect
+
+
+def _emission_material(attribute, image, output="Color"):
+    mat, attr, connect = emission_material(f"bake_{attribute}", "ShaderNodeAttribute")
+    attr.attribute_name = attribute
+    attr.attribute_type = "GEOMETRY"
+    connect(output)
+    nodes = mat.node_tree.nodes
     tex = nodes.new("ShaderNodeTexImage")
     tex.image = image
     tex.select = True

@@ -15,18 +15,10 @@ def render_textured(template, vertices, texture_path, path, width=384, height=51
     obj = bake.triangle_mesh_object("body", scene.to_blender(vertices), template.faces, uv)
     img = bpy.data.images.load(str(texture_path))
     img.colorspace_settings.name = "Non-Color"
-    mat = bpy.data.materials.new("map")
-    if bpy.app.version < (5, 0):
-        mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    nodes.clear()
-    tex = nodes.new("ShaderNodeTexImage")
+    mat, tex, connect = bake.emission_material("map", "ShaderNodeTexImage")
     tex.image = img
     tex.interpolation = "Closest"
-    emit = nodes.new("ShaderNodeEmission")
-    out = nodes.new("ShaderNodeOutputMaterial")
-    links.new(tex.outputs["Color"], emit.inputs["Color"])
-    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    connect("Color")
     obj.data.materials.append(mat)
     lo, hi = obj.bound_box[0], obj.bound_box[6]
     centre = [(a + b) / 2 for a, b in zip(lo, hi)]

@@ -154,3 +154,19 @@ def test_debian_blender_bakes_the_same_lookup(small_fbx, tmp_path):
     np.testing.assert_array_equal(la.pixel, lb.pixel)
     assert np.mean(la.face == lb.face) > 0.998
     np.testing.assert_array_equal(la.margin_pixel, lb.margin_pixel)
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None, reason="Debian's blender is not installed")
+def test_numpy_maps_equal_the_bake_of_debian_blender(tmp_path):
+    import json
+    import subprocess
+    from .conftest import ROOT
+    out = tmp_path / "check.json"
+    script = f"{ROOT}/tests/blender/bake_check_script.py"
+    proc = subprocess.run([BLENDER, "-b", "--factory-startup", "-noaudio", "-P", script, "--",
+                           str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and out.exists(), proc.stdout[-2000:] + proc.stderr[-2000:]
+    for margin, res in json.loads(out.read_text()).items():
+        assert res["masks_equal"], margin
+        assert res["max_diff"] < 1e-5 and res["pixels"] > 1000, (margin, res)
