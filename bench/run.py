@@ -113,6 +113,25 @@ def blas_name():
         return "BLAS unknown"
 
 
+def model_files_section(body):
+    import tempfile
+    from densebody_addon.core import smpl
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        writers = {"basicModel pkl (chumpy, csc)": synthetic.write_basic_model_pkl,
+                   "HMR pkl (chumpy, csc, cocoplus)": synthetic.write_hmr_pkl,
+                   "smplx-style npz": synthetic.write_smplx_npz,
+                   "our npz (save_npz)": lambda b, p: b.model().save_npz(p)}
+        for k, (label, write) in enumerate(writers.items()):
+            path = os.path.join(tmp, f"m{k}.npz" if "npz" in label else f"m{k}.pkl")
+            write(body, path)
+            rows.append(f"| {label} | {os.path.getsize(path) / 1e6:.1f} MB | "
+                        f"{median_time(lambda: smpl.load_model(path), min_reps=3):.3f} s |")
+    return ["## Model files (real-size synthetic body)", "",
+            "Load = restricted unpickling (or npz read) + all checks; median of runs.", "",
+            "| layout | size | load |", "|---|---:|---:|"] + rows
+
+
 def machine():
     cpu = "unknown CPU"
     try:
@@ -274,7 +293,7 @@ def accuracy_section(body):
     return lines
 
 
-SECTIONS = {"lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
+SECTIONS = {"files": model_files_section, "lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
             "accuracy": accuracy_section}
 
 

@@ -19,14 +19,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Lookup", "LookupError_", "rasterized_lookup", "coverage_from_bake", "margin_passes", "gather",
+__all__ = ["Lookup", "MissingLookupError", "rasterized_lookup", "coverage_from_bake", "margin_passes", "gather",
            "pixel_rows", "EncodedMaps", "encode", "MARGIN_MODES"]
 
 MARGIN_MODES = ("extend", "densebody")
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
-class LookupError_(KeyError):
+class MissingLookupError(KeyError):
     """A lookup table that is missing or inconsistent."""
 
     def __str__(self):
@@ -120,7 +120,7 @@ def coverage_from_bake(face_image: np.ndarray, bary_image: np.ndarray, num_faces
     ids = np.rint(flat_f)
     bad_id = covered & ((np.abs(flat_f - ids) > 1e-3) | (ids < 0) | (ids >= num_faces))
     if np.any(bad_id):
-        raise LookupError_(f"{int(bad_id.sum())} covered pixels have no valid triangle id")
+        raise MissingLookupError(f"{int(bad_id.sum())} covered pixels have no valid triangle id")
     pixel = np.flatnonzero(covered)
     bary = np.clip(flat_w[pixel], 0, None)
     bary /= bary.sum(1, keepdims=True)
@@ -234,7 +234,7 @@ def pixel_rows(lookup: Lookup, faces: np.ndarray, num_vertices: int):
         use = nbr >= 0
         src = row_of_pixel[nbr[use]]
         if np.any(src < 0):
-            raise LookupError_("margin pass refers to a pixel filled later")
+            raise MissingLookupError("margin pass refers to a pixel filled later")
         mix = sp.csr_matrix((coef[use], (np.nonzero(use)[0], src)), shape=(b - a, count))
         stacked = sp.vstack(blocks).tocsr() if len(blocks) > 1 else blocks[0]
         blocks = [stacked, mix @ stacked]

@@ -120,7 +120,7 @@ class LeastSquaresResampler:
         self._system = system.tocsr()
         self.rows_t = self.rows.T.tocsr()
         self.lap_t = self.lap.T.tocsr()
-        self.factor = splu(system, permc_spec="MMD_ATA", diag_pivot_thresh=0.0,
+        self.factor = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                            options={"SymmetricMode": True})
         self.num_vertices = num_vertices
         self.faces = np.asarray(faces)
@@ -226,9 +226,13 @@ class LeastSquaresResampler:
     def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
         """maps (N, S, S, C) -> (N, V, C) float64."""
         n, s, _, ch = maps.shape
-        flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)       # (N, P, C)
-        flat = np.ascontiguousarray(flat.transpose(1, 0, 2), dtype=np.float64)
-        base = self.rows_t @ flat.reshape(len(self.pixels), n * ch)
+        pixel_major = maps.transpose(1, 2, 0, 3)         # what position_map returns is a view
+        if pixel_major.flags.c_contiguous:               # of this, so rows come out directly
+            flat = pixel_major.reshape(s * s, n * ch)[self.pixels]
+        else:
+            flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
+            flat = flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
+        base = self.rows_t @ flat.astype(np.float64)
         x = self._solve(base, n, ch)                                            # (V, N, C)
         if self.rest is not None and ch == 3 and len(self.undetermined):
             act, und = self.active, self.undetermined

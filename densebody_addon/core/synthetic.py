@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import pickles
-from .smpl import JOINT_NAMES, SMPL_PARENTS, SMPLModel
+from .smpl import SMPL_PARENTS, SMPLModel
 
 __all__ = ["SyntheticBody", "make_body", "write_basic_model_pkl", "write_hmr_pkl",
            "write_smplx_npz"]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .posmap import EncodedMaps, Lookup, LookupError_, encode, gather, pixel_rows
+from .posmap import EncodedMaps, Lookup, MissingLookupError, encode, gather, pixel_rows
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -211,7 +211,7 @@ class UVTemplate:
         """The lookup table of ``size``; a clear error (with the fix) when it was not baked."""
         if size not in self.lookups:
             where = self.meta.get("path", "template.npz")
-            raise LookupError_(
+            raise MissingLookupError(
                 f"{where}: no lookup table for size {size} (has: {sorted(self.lookups) or 'none'}); "
                 f"add it with: python blender_scripts/uv_template.py --template {where} "
                 f"--size {size}")

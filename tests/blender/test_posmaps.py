@@ -87,8 +87,7 @@ def test_map_files_round_trip(small_body, tmp_path, ext, bits, tol):
     assert back.bits == bits
 
 
-def test_png_needs_an_encoding(small_body, tmp_path):
-    t = _template(small_body)
+def test_png_needs_an_encoding(tmp_path):
     maps = np.zeros((1, 8, 8, 3), np.float32)
     with pytest.raises(ValueError, match="encode the maps first"):
         images.save_position_map(tmp_path / "m.png", maps)
@@ -170,3 +169,14 @@ def test_numpy_maps_equal_the_bake_of_debian_blender(tmp_path):
     for margin, res in json.loads(out.read_text()).items():
         assert res["masks_equal"], margin
         assert res["max_diff"] < 1e-5 and res["pixels"] > 1000, (margin, res)
+
+
+def test_margin_can_be_changed_without_a_new_bake(small_body):
+    t = _template(small_body)
+    plain = bake.bake_lookup(t, 96, margin=0)
+    baked = bake.bake_lookup(t, 96, margin=3, margin_mode="densebody")
+    derived = plain.with_margin(3, "densebody")
+    for key in ("pixel", "margin_pixel", "margin_nbr", "margin_offsets"):
+        np.testing.assert_array_equal(getattr(derived, key), getattr(baked, key))
+    np.testing.assert_array_equal(derived.margin_coef, baked.margin_coef)
+    assert derived.mask.sum() > plain.mask.sum()

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from densebody_addon.core import pickles, smpl, synthetic
+from densebody_addon.core import pickles, smpl
 
 
 @pytest.mark.parametrize("layout", ["basic", "hmr", "smplx", "own"])
