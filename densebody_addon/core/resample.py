@@ -99,8 +99,8 @@ class LeastSquaresResampler:
 
     ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``; it only decides the vertices the
     pixels leave undetermined (``self.determined`` tells which are not). With ``rest_vertices``
-    (V, 3) (any units), each refinement round then moves just the undetermined vertices by
-    ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes the Laplacian of the estimate
+    (V, 3) (any units), each refinement round then moves the undetermined vertices U (all of
+    them when lam is large, as for 8-bit maps) by ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes the Laplacian of the estimate
     towards ``delta``, the rest mesh's Laplacian coordinates turned and scaled like their
     cluster of the current estimate (as-rigid-as-possible style). So vertices without data take
     the local shape of the rest mesh instead of being flattened. Both factorisations are made
@@ -114,7 +114,8 @@ class LeastSquaresResampler:
         self.rows, self.pixels = pixel_rows(lookup, faces, num_vertices)
         normal = (self.rows.T @ self.rows).tocsc()
         self.lap = umbrella_laplacian(faces, num_vertices)
-        self.lam = lam * float(normal.diagonal().mean())
+        self.data_scale = float(normal.diagonal().mean())
+        self.lam = lam * self.data_scale
         reg = (self.lap.T @ self.lap).tocsc()
         system = (normal + self.lam * reg).tocsc()
         self._system = system.tocsr()
@@ -126,9 +127,14 @@ class LeastSquaresResampler:
         self.faces = np.asarray(faces)
         covered = abs(self.rows[: len(lookup.pixel)])
         self.own_pixels = np.asarray(covered.sum(axis=0)).ravel() > 0   # (V,) bool
-        # Determined vertices do not move when the regulariser's target moves.
+        # Determined vertices do not move when the regulariser's target moves (measured with a
+        # tiny weight, so that it is a property of the pixels, not of lam).
+        probe_lam = 1e-6 * self.data_scale
+        probe_factor = self.factor if self.lam <= probe_lam else splu(
+            (normal + probe_lam * reg).tocsc(), permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         probe = np.random.default_rng(0).normal(size=(num_vertices, 3))
-        moved = self.factor.solve(np.asfortranarray(self.lam * (reg @ probe)))
+        moved = probe_factor.solve(np.asfortranarray(probe_lam * (reg @ probe)))
         self.determined = np.linalg.norm(moved, axis=1) < 1e-4 * np.sqrt(3)
         self.rest = None
         if rest_vertices is not None:
@@ -140,10 +146,12 @@ class LeastSquaresResampler:
         edges = np.unique(np.sort(edges, axis=1), axis=0)
         ei = np.concatenate([edges[:, 0], edges[:, 1]])
         ej = np.concatenate([edges[:, 1], edges[:, 0]])
-        undetermined = ~self.determined
-        active = undetermined.copy()
-        active[ei[undetermined[ej]]] = True
-        self.undetermined = np.flatnonzero(undetermined)
+        # With a tiny lam only the undetermined vertices feel the regulariser; with a large one
+        # (noisy 8-bit maps) all do, and all are refined.
+        refined = ~self.determined if self.lam <= 1e-5 * self.data_scale else np.ones(nv, bool)
+        active = refined.copy()
+        active[ei[refined[ej]]] = True
+        self.refined = np.flatnonzero(refined)
         self.active = np.flatnonzero(active)
         # Rotations are estimated per cluster: active vertices in one cell of a grid over the
         # rest mesh (about 1/50 of its size), e.g. a finger tip, moving nearly rigidly.
@@ -180,12 +188,21 @@ class LeastSquaresResampler:
         self.delta0 = (self.lap @ rest)[self.active]                               # (A, 3)
         self.rest = rest
         # Refinement rounds only change the right-hand side on active vertices, and only
-        # undetermined vertices move: a round solves with the (small) block of those.
-        from scipy.sparse.linalg import splu
-        block = self._system[self.undetermined][:, self.undetermined].tocsc()
-        self.factor_uu = splu(block, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                              options={"SymmetricMode": True})
-        self.lap_t_ua = self.lap_t[self.undetermined][:, self.active].tocsr()
+        # undetermined vertices move: a round solves with the (small) block of those. Up to a
+        # few thousand of them, a dense inverse (scipy's BLAS) is faster than sparse solves.
+        block = self._system[self.refined][:, self.refined]
+        if len(self.refined) == nv:
+            self.factor_uu = self.factor
+        elif len(self.refined) <= 5000:
+            import scipy.linalg
+            self.inverse_uu = np.asfortranarray(scipy.linalg.inv(block.toarray()))
+            self.factor_uu = None
+        else:
+            from scipy.sparse.linalg import splu
+            self.factor_uu = splu(block.tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                  diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self.lap_t_ua = self.lap_t[self.refined][:, self.active].tocsr()
+        self.lap_act = self.lap[self.active].tocsr()
 
     def _cluster_normals(self, x):
         """Mean unit normal (C, N, 3) of each cluster's faces; x: (V, N, 3)."""
@@ -220,6 +237,12 @@ class LeastSquaresResampler:
         turned = rot * np.where(good, scale, 0.0)[..., None, None]             # (C, N, 3, 3)
         return np.einsum("anij,aj->ani", turned[self.cluster], self.delta0), good[self.cluster]
 
+    def _solve_uu(self, rhs):
+        if self.factor_uu is not None:
+            return self.factor_uu.solve(np.asfortranarray(rhs))
+        from scipy.linalg import blas  # scipy's BLAS: NumPy 1.26's misreads some CPUs
+        return blas.dgemm(1.0, self.inverse_uu, np.asfortranarray(rhs))
+
     def _solve(self, rhs, n, ch):
         return self.factor.solve(np.asfortranarray(rhs)).reshape(self.num_vertices, n, ch)
 
@@ -234,12 +257,12 @@ class LeastSquaresResampler:
             flat = flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
         base = self.rows_t @ flat.astype(np.float64)
         x = self._solve(base, n, ch)                                            # (V, N, C)
-        if self.rest is not None and ch == 3 and len(self.undetermined):
-            act, und = self.active, self.undetermined
+        if self.rest is not None and ch == 3 and len(self.refined):
+            act, und = self.active, self.refined
             for _ in range(iterations):
-                current = (self.lap[act] @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
+                current = (self.lap_act @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
                 turned, good = self._rest_delta_now(x)
                 change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
                 rhs = self.lam * (self.lap_t_ua @ change.reshape(len(act), -1))
-                x[und] += self.factor_uu.solve(np.asfortranarray(rhs)).reshape(len(und), n, ch)
+                x[und] += self._solve_uu(rhs).reshape(len(und), n, ch)
         return x.transpose(1, 0, 2)
