@@ -253,6 +253,10 @@ def maps_speed_section(body):
             "written pixel-major; batch 64 is slower per map because its 50 MB output no longer "
             "fits the cache (see the notes).", "",
             "| step | ours | baseline in the same run | ratio |", "|---|---:|---|---:|"] + rows + [
+            "", f"Machine speed in this run: the seed's per-pixel solve took {per_pixel * 1e3:.2f} ms "
+            f"a pixel; REFERENCE.md measured about 2.4 ms on this kind of machine, so this run "
+            f"went {per_pixel / 2.4e-3:.1f}x slower than that (a shared VM; figures from one run "
+            "to the next vary by up to 2x, the ratios much less).",
             "", "Goals: lookup tables at 512 in <= 2 s; >= 1,000 maps/s; lsq >= 200 maps/s."]
 
 
