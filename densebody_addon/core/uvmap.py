@@ -168,7 +168,9 @@ class UVTemplate:
                      else {}),
                   "meta": np.array(json.dumps(dict(
                       {k: v for k, v in self.meta.items() if k != "path"},
-                      num_vertices=self.num_vertices, convention_version=CONVENTION_VERSION)))}
+                      num_vertices=self.num_vertices, num_uv_vertices=len(self.texcoords),
+                      num_faces=len(self.faces), lookup_sizes=sorted(self.lookups),
+                      convention_version=CONVENTION_VERSION)))}
         for size, table in self.lookups.items():
             for key, value in table.to_arrays().items():
                 arrays[f"lookup{size}_{key}"] = value

@@ -115,6 +115,8 @@ def test_template_file_round_trip_and_metadata(small_fbx, tmp_path):
     assert back.meta["uv_layer"] == "UVMap" and len(back.meta["source_sha256"]) == 64
     assert back.meta["convention_version"] == uvmap.CONVENTION_VERSION
     assert back.meta["num_vertices"] == tpl.num_vertices
+    assert back.meta["num_uv_vertices"] == len(tpl.texcoords)
+    assert back.meta["num_faces"] == len(tpl.faces)
     with np.load(path, allow_pickle=False) as data:  # plain arrays only
         assert "v_to_vt_offsets" in data.files
 
