@@ -13,6 +13,8 @@ $(VENV)/.ready: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "bpy==5.0.1" "numpy<2" h5py scipy pytest
+	@# Optional: CHOLMOD for the lsq resample (needs SuiteSparse headers: libsuitesparse-dev).
+	$(PY) -m pip install -q "scikit-sparse==0.4.16" || echo "note: scikit-sparse not built; lsq uses SuperLU"
 	touch $@
 
 $(VENV_NP2)/.ready: pyproject.toml

@@ -73,6 +73,23 @@ def umbrella_laplacian(faces: np.ndarray, num_vertices: int):
     return (sp.identity(num_vertices, format="csr") - inv @ adj).tocsr()
 
 
+def spd_solver(matrix):
+    """A solve function for a sparse symmetric positive definite matrix, factorised once.
+
+    CHOLMOD (scikit-sparse) when it is installed: its supernodal solves ran about twice as fast
+    as SuperLU's here; otherwise scipy's SuperLU in symmetric mode. ``solve(rhs (n, k))``.
+    """
+    try:
+        from sksparse.cholmod import cholesky
+    except ImportError:
+        from scipy.sparse.linalg import splu
+        lu = splu(matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+        return lambda rhs: lu.solve(np.asfortranarray(rhs))
+    factor = cholesky(matrix.tocsc())
+    return lambda rhs: factor(np.asfortranarray(rhs))
+
+
 def _inverse_transpose(m):
     """(..., 3, 3) -> (inverse transpose, determinant), by cofactors (elementwise: fast for
     many small matrices, where ``np.linalg`` loops over them one by one)."""
@@ -110,19 +127,23 @@ class LeastSquaresResampler:
     def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,
                  rest_vertices=None):
         import scipy.sparse as sp
-        from scipy.sparse.linalg import splu
         self.rows, self.pixels = pixel_rows(lookup, faces, num_vertices)
         normal = (self.rows.T @ self.rows).tocsc()
         self.lap = umbrella_laplacian(faces, num_vertices)
         self.data_scale = float(normal.diagonal().mean())
         self.lam = lam * self.data_scale
         reg = (self.lap.T @ self.lap).tocsc()
-        system = (normal + self.lam * reg).tocsc()
+        # A part of the mesh that no pixel sees has no position in the map at all: pin it (at
+        # the origin) so that the system stays positive definite; ``unseen`` marks it.
+        from scipy.sparse.csgraph import connected_components
+        _, part = connected_components(self.lap, directed=False)
+        self.unseen = ~np.isin(part, np.unique(part[normal.diagonal() > 0]))
+        pin = sp.diags(self.unseen * (1e-6 * self.data_scale))
+        system = (normal + self.lam * reg + pin).tocsc()
         self._system = system.tocsr()
         self.rows_t = self.rows.T.tocsr()
         self.lap_t = self.lap.T.tocsr()
-        self.factor = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                           options={"SymmetricMode": True})
+        self.solve_system = spd_solver(system)
         self.num_vertices = num_vertices
         self.faces = np.asarray(faces)
         covered = abs(self.rows[: len(lookup.pixel)])
@@ -130,11 +151,10 @@ class LeastSquaresResampler:
         # Determined vertices do not move when the regulariser's target moves (measured with a
         # tiny weight, so that it is a property of the pixels, not of lam).
         probe_lam = 1e-6 * self.data_scale
-        probe_factor = self.factor if self.lam <= probe_lam else splu(
-            (normal + probe_lam * reg).tocsc(), permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        probe_solve = self.solve_system if self.lam <= probe_lam else spd_solver(
+            normal + probe_lam * reg + pin)
         probe = np.random.default_rng(0).normal(size=(num_vertices, 3))
-        moved = probe_factor.solve(np.asfortranarray(probe_lam * (reg @ probe)))
+        moved = probe_solve(probe_lam * (reg @ probe))
         self.determined = np.linalg.norm(moved, axis=1) < 1e-4 * np.sqrt(3)
         self.rest = None
         if rest_vertices is not None:
@@ -191,16 +211,14 @@ class LeastSquaresResampler:
         # undetermined vertices move: a round solves with the (small) block of those. Up to a
         # few thousand of them, a dense inverse (scipy's BLAS) is faster than sparse solves.
         block = self._system[self.refined][:, self.refined]
+        self.inverse_uu = None
         if len(self.refined) == nv:
-            self.factor_uu = self.factor
+            self.solve_uu = self.solve_system
         elif len(self.refined) <= 5000:
             import scipy.linalg
             self.inverse_uu = np.asfortranarray(scipy.linalg.inv(block.toarray()))
-            self.factor_uu = None
         else:
-            from scipy.sparse.linalg import splu
-            self.factor_uu = splu(block.tocsc(), permc_spec="MMD_AT_PLUS_A",
-                                  diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            self.solve_uu = spd_solver(block)
         self.lap_t_ua = self.lap_t[self.refined][:, self.active].tocsr()
         self.lap_act = self.lap[self.active].tocsr()
 
@@ -228,8 +246,9 @@ class LeastSquaresResampler:
         rot = cov / np.maximum(weight, 1e-30)
         for _ in range(8):  # Newton's polar iteration with determinant scaling (Higham)
             inv_t, det = _inverse_transpose(rot)
-            gamma = np.abs(det) ** (-1.0 / 3.0)
-            gamma = np.where(np.isfinite(gamma) & (gamma > 0), gamma, 1.0)[..., None, None]
+            size = np.abs(det)
+            gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
+            gamma = gamma[..., None, None]
             rot = 0.5 * (gamma * rot + inv_t / gamma)
         inv_t, det = _inverse_transpose(rot)
         good = (det > 0) & (np.abs(inv_t - rot).max(axis=(2, 3)) < 1e-6)    # orthogonal
@@ -238,13 +257,13 @@ class LeastSquaresResampler:
         return np.einsum("anij,aj->ani", turned[self.cluster], self.delta0), good[self.cluster]
 
     def _solve_uu(self, rhs):
-        if self.factor_uu is not None:
-            return self.factor_uu.solve(np.asfortranarray(rhs))
+        if self.inverse_uu is None:
+            return self.solve_uu(rhs)
         from scipy.linalg import blas  # scipy's BLAS: NumPy 1.26's misreads some CPUs
         return blas.dgemm(1.0, self.inverse_uu, np.asfortranarray(rhs))
 
     def _solve(self, rhs, n, ch):
-        return self.factor.solve(np.asfortranarray(rhs)).reshape(self.num_vertices, n, ch)
+        return self.solve_system(rhs).reshape(self.num_vertices, n, ch)
 
     def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
         """maps (N, S, S, C) -> (N, V, C) float64."""

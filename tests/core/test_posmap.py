@@ -158,3 +158,17 @@ def test_resample_of_a_single_map_and_bad_sizes(small_body):
         t.resample(single, 64)
     with pytest.raises(ValueError, match="unknown method"):
         t.resample(single, 32, "nearest")
+
+
+def test_both_sparse_solvers_give_the_same_vertices(small_body, small_model, rng, monkeypatch):
+    """CHOLMOD (when scikit-sparse is installed) and SuperLU solve the same system."""
+    import sys
+    pytest.importorskip("sksparse.cholmod")
+    size = 64
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices.astype(np.float64)
+    fast = _template(small_body, [size])
+    a = fast.resample(fast.position_map(verts, size), size)
+    monkeypatch.setitem(sys.modules, "sksparse.cholmod", None)
+    slow = _template(small_body, [size])
+    b = slow.resample(slow.position_map(verts, size), size)
+    np.testing.assert_allclose(a, b, atol=1e-9)
