@@ -204,6 +204,11 @@ class LeastSquaresResampler:
                                          np.concatenate([self.edge_j, self.edge_i]))),
                                        shape=(nc, nv)) for k in range(3)]
         self.rest_normals = self._cluster_normals(rest[:, None])[:, 0]            # (C, 3)
+        # two rest tangents per cluster: the current normal is the cross product of their images
+        helper = np.where(np.abs(self.rest_normals[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+        t1 = np.cross(self.rest_normals, helper)
+        t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-30)
+        self.rest_tangents = np.stack([t1, np.cross(self.rest_normals, t1)], axis=1)  # (C, 2, 3)
         self.rest_ring = self.cluster_edges @ np.sum(rest_edges ** 2, axis=1)      # (C,)
         self.delta0 = (self.lap @ rest)[self.active]                               # (A, 3)
         self.rest = rest
@@ -216,7 +221,9 @@ class LeastSquaresResampler:
             self.solve_uu = self.solve_system
         elif len(self.refined) <= 5000:
             import scipy.linalg
-            self.inverse_uu = np.asfortranarray(scipy.linalg.inv(block.toarray()))
+            # lam folded in; float32 is plenty for a correction of a few millimetres
+            self.inverse_uu = np.asfortranarray(self.lam * scipy.linalg.inv(block.toarray()),
+                                                dtype=np.float32)
         else:
             self.solve_uu = spd_solver(block)
         self.lap_t_ua = self.lap_t[self.refined][:, self.active].tocsr()
@@ -241,8 +248,11 @@ class LeastSquaresResampler:
         flat = x.reshape(len(x), -1)
         ring = np.stack([(g @ flat).reshape(-1, n, 3) for g in self.edge_cov], axis=3)
         weight = np.sqrt(np.sum(ring * ring, axis=(2, 3)))[..., None, None]
-        cov = ring + weight * (self._cluster_normals(x)[..., :, None]
-                               * self.rest_normals[:, None, None, :])
+        # ring ~ s R on the rest tangent plane, so R n0 ~ (ring t1) x (ring t2)
+        images = np.einsum("cnij,ckj->cnki", ring, self.rest_tangents)          # (C, N, 2, 3)
+        normal_now = np.cross(images[:, :, 0], images[:, :, 1])
+        normal_now /= np.maximum(np.linalg.norm(normal_now, axis=2, keepdims=True), 1e-30)
+        cov = ring + weight * (normal_now[..., :, None] * self.rest_normals[:, None, None, :])
         rot = cov / np.maximum(weight, 1e-30)
         for _ in range(8):  # Newton's polar iteration with determinant scaling (Higham)
             inv_t, det = _inverse_transpose(rot)
@@ -256,11 +266,12 @@ class LeastSquaresResampler:
         turned = rot * np.where(good, scale, 0.0)[..., None, None]             # (C, N, 3, 3)
         return np.einsum("anij,aj->ani", turned[self.cluster], self.delta0), good[self.cluster]
 
-    def _solve_uu(self, rhs):
+    def _lam_solve_uu(self, rhs):
+        """A_UU^-1 (lam' rhs)."""
         if self.inverse_uu is None:
-            return self.solve_uu(rhs)
+            return self.solve_uu(self.lam * rhs)
         from scipy.linalg import blas  # scipy's BLAS: NumPy 1.26's misreads some CPUs
-        return blas.dgemm(1.0, self.inverse_uu, np.asfortranarray(rhs))
+        return blas.sgemm(1.0, self.inverse_uu, np.asfortranarray(rhs, dtype=np.float32))
 
     def _solve(self, rhs, n, ch):
         return self.solve_system(rhs).reshape(self.num_vertices, n, ch)
@@ -282,6 +293,6 @@ class LeastSquaresResampler:
                 current = (self.lap_act @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
                 turned, good = self._rest_delta_now(x)
                 change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
-                rhs = self.lam * (self.lap_t_ua @ change.reshape(len(act), -1))
-                x[und] += self._solve_uu(rhs).reshape(len(und), n, ch)
+                rhs = self.lap_t_ua @ change.reshape(len(act), -1)
+                x[und] += self._lam_solve_uu(rhs).reshape(len(und), n, ch)
         return x.transpose(1, 0, 2)
