@@ -179,6 +179,9 @@ class LeastSquaresResampler:
         keys = np.floor(rest[self.active] / cell).astype(np.int64)
         _, cluster = np.unique(keys, axis=0, return_inverse=True)
         cluster = cluster.reshape(-1)
+        by_cluster = np.argsort(cluster, kind="stable")   # so a cluster's vertices are adjacent
+        self.active, cluster = self.active[by_cluster], cluster[by_cluster]
+        self.cluster_counts = np.bincount(cluster)
         cluster_of = np.full(nv, -1)
         cluster_of[self.active] = cluster
         keep = active[ei]
@@ -199,10 +202,10 @@ class LeastSquaresResampler:
         # cov_c = sum over the cluster's edges of (x_j - x_i) rest_edge^T = sum_v x_v g_cv^T:
         # one sparse (C, V) matrix per component of g.
         ce = cluster_of[self.edge_i]
-        self.edge_cov = [sp.csr_matrix((np.concatenate([rest_edges[:, k], -rest_edges[:, k]]),
-                                        (np.concatenate([ce, ce]),
-                                         np.concatenate([self.edge_j, self.edge_i]))),
-                                       shape=(nc, nv)) for k in range(3)]
+        self.edge_cov = sp.vstack([
+            sp.csr_matrix((np.concatenate([rest_edges[:, k], -rest_edges[:, k]]),
+                           (np.concatenate([ce, ce]), np.concatenate([self.edge_j, self.edge_i]))),
+                          shape=(nc, nv)) for k in range(3)]).tocsr()             # (3C, V)
         self.rest_normals = self._cluster_normals(rest[:, None])[:, 0]            # (C, 3)
         # two rest tangents per cluster: the current normal is the cross product of their images
         helper = np.where(np.abs(self.rest_normals[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
@@ -246,7 +249,7 @@ class LeastSquaresResampler:
         """
         n = x.shape[1]
         flat = x.reshape(len(x), -1)
-        ring = np.stack([(g @ flat).reshape(-1, n, 3) for g in self.edge_cov], axis=3)
+        ring = (self.edge_cov @ flat).reshape(3, -1, n, 3).transpose(1, 2, 3, 0)  # (C, N, 3, 3)
         weight = np.sqrt(np.sum(ring * ring, axis=(2, 3)))[..., None, None]
         # ring ~ s R on the rest tangent plane, so R n0 ~ (ring t1) x (ring t2)
         images = np.einsum("cnij,ckj->cnki", ring, self.rest_tangents)          # (C, N, 2, 3)
@@ -264,7 +267,9 @@ class LeastSquaresResampler:
         good = (det > 0) & (np.abs(inv_t - rot).max(axis=(2, 3)) < 1e-6)    # orthogonal
         scale = np.einsum("cnij,cnij->cn", rot, ring) / np.maximum(self.rest_ring, 1e-30)[:, None]
         turned = rot * np.where(good, scale, 0.0)[..., None, None]             # (C, N, 3, 3)
-        return np.einsum("anij,aj->ani", turned[self.cluster], self.delta0), good[self.cluster]
+        per_vertex = np.repeat(turned, self.cluster_counts, axis=0)               # (A, N, 3, 3)
+        return (np.einsum("anij,aj->ani", per_vertex, self.delta0),
+                np.repeat(good, self.cluster_counts, axis=0))
 
     def _lam_solve_uu(self, rhs):
         """A_UU^-1 (lam' rhs)."""
