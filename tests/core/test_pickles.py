@@ -75,8 +75,15 @@ def test_sparse_pickle_is_what_scipy_reads(tmp_path):
     dense = np.array([[0.0, 0.25, 0.75], [1.0, 0.0, 0.0]])
     path = tmp_path / "sparse.pkl"
     pickles.dump_py2(pickles.SparseMatrix.from_dense(dense), path)
-    with open(path, "rb") as fh:  # trusted: written just above
-        real = pickle.load(fh, encoding="latin1")
+    class ScipyOnlyUnpickler(pickle.Unpickler):   # restricted: NumPy and scipy.sparse only
+        def find_class(self, module, name):
+            if module.startswith(("numpy", "scipy.sparse")) or (module, name) in (
+                    ("copyreg", "_reconstructor"), ("builtins", "object")):
+                return super().find_class(module, name)
+            raise pickle.UnpicklingError(f"{module}.{name}")
+
+    with open(path, "rb") as fh:
+        real = ScipyOnlyUnpickler(fh, encoding="latin1").load()
     assert scipy_sparse.issparse(real) and real.format == "csc"
     np.testing.assert_array_equal(real.toarray(), dense)
 
