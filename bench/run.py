@@ -261,7 +261,6 @@ def maps_speed_section(body):
 
 
 def accuracy_section(body):
-    from densebody_addon.core import uvmap  # noqa: F401
     sizes = (128, 256, 512)
     t = _template_with_lookups(body, sizes)
     frames = _posed_frames(body, 4, seed=5)

@@ -146,8 +146,6 @@ class LeastSquaresResampler:
         self.solve_system = spd_solver(system)
         self.num_vertices = num_vertices
         self.faces = np.asarray(faces)
-        covered = abs(self.rows[: len(lookup.pixel)])
-        self.own_pixels = np.asarray(covered.sum(axis=0)).ravel() > 0   # (V,) bool
         # Determined vertices do not move when the regulariser's target moves (measured with a
         # tiny weight, so that it is a property of the pixels, not of lam).
         probe_lam = 1e-6 * self.data_scale
@@ -187,7 +185,6 @@ class LeastSquaresResampler:
         keep = active[ei]
         self.edge_i, self.edge_j = ei[keep], ej[keep]
         nc = int(cluster.max()) + 1 if len(cluster) else 0
-        self.cluster = cluster
         self.cluster_edges = sp.csr_matrix(
             (np.ones(len(self.edge_i)), (cluster_of[self.edge_i], np.arange(len(self.edge_i)))),
             shape=(nc, len(self.edge_i)))
