@@ -9,7 +9,7 @@ DEMO_OUT ?= demo_output
 
 .PHONY: demo test test-core bench clean
 
-$(VENV)/.ready: pyproject.toml
+$(VENV)/.ready: pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "bpy==5.0.1" "numpy<2" h5py scipy pytest
@@ -17,7 +17,7 @@ $(VENV)/.ready: pyproject.toml
 	$(PY) -m pip install -q "scikit-sparse==0.4.16" || echo "note: scikit-sparse not built; lsq uses SuperLU"
 	touch $@
 
-$(VENV_NP2)/.ready: pyproject.toml
+$(VENV_NP2)/.ready: pyproject.toml Makefile
 	test -x $(PY_NP2) || $(PYTHON) -m venv $(VENV_NP2)
 	$(PY_NP2) -m pip install -q --upgrade pip
 	$(PY_NP2) -m pip install -q "numpy>=2" scipy h5py pytest
@@ -32,7 +32,7 @@ test: $(VENV)/.ready test-core
 test-core: $(VENV_NP2)/.ready
 	$(PY_NP2) -m pytest -q -m "not blender_binary" tests/core
 
-bench: $(VENV)/.ready
+bench: $(VENV)/.ready $(VENV_NP2)/.ready
 	$(PY) bench/run.py --out BENCHMARKS.md
 
 clean:
