@@ -141,7 +141,7 @@ class LeastSquaresResampler:
         pin = sp.diags(self.unseen * (1e-6 * self.data_scale))
         system = (normal + self.lam * reg + pin).tocsc()
         self._system = system.tocsr()
-        self.rows_t = self.rows.T.tocsr()
+        self.rows_t = self.rows.tocsr().T   # CSC: the product walks the pixel rows in order
         self.lap_t = self.lap.T.tocsr()
         self.solve_system = spd_solver(system)
         self.num_vertices = num_vertices
