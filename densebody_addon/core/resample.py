@@ -254,7 +254,7 @@ class LeastSquaresResampler:
         normal_now /= np.maximum(np.linalg.norm(normal_now, axis=2, keepdims=True), 1e-30)
         cov = ring + weight * (normal_now[..., :, None] * self.rest_normals[:, None, None, :])
         rot = cov / np.maximum(weight, 1e-30)
-        for _ in range(8):  # Newton's polar iteration with determinant scaling (Higham)
+        for _ in range(6):  # Newton's polar iteration with determinant scaling (Higham)
             inv_t, det = _inverse_transpose(rot)
             size = np.abs(det)
             gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
