@@ -115,13 +115,14 @@ class LeastSquaresResampler:
     """Least squares over the pixels, ``(R^T R + lam' L^T L) X = R^T M``, for one lookup.
 
     ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``; it only decides the vertices the
-    pixels leave undetermined (``self.determined`` tells which are not). With ``rest_vertices``
-    (V, 3) (any units), each refinement round then moves the undetermined vertices U (all of
-    them when lam is large, as for 8-bit maps) by ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes the Laplacian of the estimate
-    towards ``delta``, the rest mesh's Laplacian coordinates turned and scaled like their
-    cluster of the current estimate (as-rigid-as-possible style). So vertices without data take
-    the local shape of the rest mesh instead of being flattened. Both factorisations are made
-    once and reused for every map and round.
+    pixels leave undetermined (``self.determined`` tells which are determined; ``self.unseen``
+    marks parts no pixel sees, pinned at the origin). With ``rest_vertices`` (V, 3) (any
+    units), each refinement round then moves the undetermined vertices U (all of them when lam
+    is large, as for 8-bit maps) by ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes
+    the Laplacian of the estimate towards ``delta``, the rest mesh's Laplacian coordinates
+    turned and scaled like their cluster of the current estimate (as-rigid-as-possible style).
+    So vertices without data take the local shape of the rest mesh instead of being flattened.
+    All factorisations are made once and reused for every map and round.
     """
 
     def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,

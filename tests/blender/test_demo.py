@@ -33,3 +33,12 @@ def test_previews_show_something(tmp_path):
     assert len(np.unique((atlas * 255).astype(int).reshape(-1, 3), axis=0)) > 40
     mask = images.load_image(tmp_path / "previews" / "mask.png")
     assert set(np.unique(np.round(mask[..., 0].astype(np.float64), 2)).tolist()) <= {0.0, 0.45, 1.0}
+
+
+def test_preview_of_a_missing_size_says_how_to_add_it(small_fbx, tmp_path):
+    out = tmp_path / "t.npz"
+    assert run_script("uv_template.py", "--mesh", small_fbx[0], "--out", out).returncode == 0
+    proc = run_script("uv_preview.py", "--template", out, "--size", 64, "--out", tmp_path / "p")
+    assert proc.returncode == 2
+    assert "no lookup table for size 64" in proc.stderr and "--size 64" in proc.stderr
+    assert not (tmp_path / "p").exists()
