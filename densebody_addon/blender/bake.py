@@ -11,27 +11,15 @@ import bpy
 import numpy as np
 
 from ..core import posmap
+from . import scene
 
 MARGIN_TYPES = ("EXTEND", "ADJACENT_FACES")
 
 
 def triangle_mesh_object(name, vertices, faces, uv_tris):
     """A triangle mesh object: vertices (V, 3), faces (F, 3), corner UVs (F, 3, 2)."""
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(vertices))
-    mesh.vertices.foreach_set("co", np.asarray(vertices, np.float32).ravel())
-    mesh.loops.add(3 * len(faces))
-    mesh.loops.foreach_set("vertex_index", np.asarray(faces, np.int32).ravel())
-    mesh.polygons.add(len(faces))
-    mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * len(faces), 3, dtype=np.int32))
-    if bpy.app.version < (4, 0):
-        mesh.polygons.foreach_set("loop_total", np.full(len(faces), 3, np.int32))
-    uv = mesh.uv_layers.new(name="UVMap")
-    uv.data.foreach_set("uv", np.asarray(uv_tris, np.float32).ravel())
-    mesh.update(calc_edges=True)
-    obj = bpy.data.objects.new(name, mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
+    return scene.mesh_object(name, vertices, np.full(len(faces), 3), faces,
+                             np.asarray(uv_tris).reshape(-1, 2), validate=False)
 
 
 def set_color_attribute(obj, name, values, domain):
@@ -152,10 +140,7 @@ def bake_lookup(template, size, margin=4, margin_mode="extend") -> posmap.Lookup
     bpy.data.objects.remove(obj)
     bpy.data.meshes.remove(mesh)
     pixel, face_ids, weights = posmap.coverage_from_bake(face, bary, nf)
-    covered = np.zeros(size * size, bool)
-    covered[pixel] = True
-    passes = posmap.margin_passes(covered.reshape(size, size), margin, margin_mode)
-    return posmap.Lookup(size, pixel, face_ids, weights, *passes, margin, margin_mode)
+    return posmap.Lookup.from_coverage(size, pixel, face_ids, weights, margin, margin_mode)
 
 
 def bake_positions(template, vertices, size, margin=0, margin_type="EXTEND"):

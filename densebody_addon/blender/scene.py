@@ -18,30 +18,39 @@ def reset_scene():
     bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
+def mesh_object(name, vertices, sizes, corner_v, corner_uv=None, uv_name="UVMap",
+                validate=True):
+    """A mesh object from arrays: vertices (V, 3), polygon sizes (P,), corner vertex ids (L,),
+    corner UVs (L, 2) or None."""
+    mesh = bpy.data.meshes.new(name)
+    sizes = np.asarray(sizes, np.int32)
+    mesh.vertices.add(len(vertices))
+    mesh.vertices.foreach_set("co", np.asarray(vertices, np.float32).ravel())
+    mesh.loops.add(int(sizes.sum()))
+    mesh.loops.foreach_set("vertex_index", np.asarray(corner_v, np.int32).ravel())
+    mesh.polygons.add(len(sizes))
+    mesh.polygons.foreach_set("loop_start", (np.cumsum(sizes) - sizes).astype(np.int32))
+    if bpy.app.version < (4, 0):  # read-only (derived from loop_start) since 4.0
+        mesh.polygons.foreach_set("loop_total", sizes)
+    if corner_uv is not None:
+        layer = mesh.uv_layers.new(name=uv_name)
+        layer.data.foreach_set("uv", np.asarray(corner_uv, np.float32).ravel())
+    mesh.update(calc_edges=True)
+    if validate:
+        mesh.validate(clean_customdata=False)
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
 def make_mesh_object(name, vertices, polygons, polygon_uvs=None, uv_name="UVMap"):
     """A mesh object from vertices (V, 3) and polygons (lists of vertex ids).
 
     polygon_uvs: per polygon, a (k, 2) array of corner UVs, in the polygon's corner order.
     """
-    mesh = bpy.data.meshes.new(name)
-    sizes = np.array([len(p) for p in polygons])
-    mesh.vertices.add(len(vertices))
-    mesh.vertices.foreach_set("co", np.asarray(vertices, np.float32).ravel())
-    mesh.loops.add(int(sizes.sum()))
-    mesh.loops.foreach_set("vertex_index", np.concatenate(polygons).astype(np.int32))
-    mesh.polygons.add(len(polygons))
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
-    mesh.polygons.foreach_set("loop_start", starts)
-    if bpy.app.version < (4, 0):  # read-only (derived from loop_start) since 4.0
-        mesh.polygons.foreach_set("loop_total", sizes.astype(np.int32))
-    if polygon_uvs is not None:
-        layer = mesh.uv_layers.new(name=uv_name)
-        layer.data.foreach_set("uv", np.concatenate(polygon_uvs).astype(np.float32).ravel())
-    mesh.update(calc_edges=True)
-    mesh.validate(clean_customdata=False)
-    obj = bpy.data.objects.new(name, mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
+    uvs = None if polygon_uvs is None else np.concatenate(polygon_uvs)
+    return mesh_object(name, vertices, [len(p) for p in polygons], np.concatenate(polygons),
+                       uvs, uv_name)
 
 
 def make_smpl_rig(body, mesh_name="m_avg"):

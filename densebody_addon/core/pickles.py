@@ -172,6 +172,8 @@ def _plain(obj):
     """Replace stand-ins by NumPy arrays, recursively through dicts, lists and tuples."""
     if isinstance(obj, (ChumpyArray, SparseMatrix)):
         return obj.to_array()
+    if isinstance(obj, np.ndarray) and obj.dtype.hasobject and obj.size == 1:
+        return _plain(obj.reshape(-1)[0])     # how np.savez stores a single object
     if isinstance(obj, dict):
         return {k: _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -68,24 +68,33 @@ class Lookup:
                    arrays["margin_coef"].astype(np.float32),
                    arrays["margin_offsets"].astype(np.int64), margin, MARGIN_MODES[mode])
 
+    @classmethod
+    def from_coverage(cls, size: int, pixel, face, bary, margin: int = 4,
+                      mode: str = "extend") -> "Lookup":
+        """The lookup of covered pixels (ascending) plus its derived margin passes."""
+        covered = np.zeros(size * size, bool)
+        covered[pixel] = True
+        passes = margin_passes(covered.reshape(size, size), margin, mode)
+        return cls(size, pixel, face, bary, *passes, margin, mode)
+
+    def _flags(self, *index_arrays) -> np.ndarray:
+        m = np.zeros(self.size * self.size, bool)
+        for idx in index_arrays:
+            m[idx] = True
+        return m.reshape(self.size, self.size)
+
     @property
     def mask(self) -> np.ndarray:
         """(S, S) bool: pixels that hold a value (covered or margin)."""
-        m = np.zeros(self.size * self.size, bool)
-        m[self.pixel] = True
-        m[self.margin_pixel] = True
-        return m.reshape(self.size, self.size)
+        return self._flags(self.pixel, self.margin_pixel)
 
     @property
     def covered_mask(self) -> np.ndarray:
-        m = np.zeros(self.size * self.size, bool)
-        m[self.pixel] = True
-        return m.reshape(self.size, self.size)
+        return self._flags(self.pixel)
 
     def with_margin(self, margin: int, mode: str = "extend") -> "Lookup":
         """The same coverage with other margin passes (derived in NumPy, no bake needed)."""
-        passes = margin_passes(self.covered_mask, margin, mode)
-        return Lookup(self.size, self.pixel, self.face, self.bary, *passes, margin, mode)
+        return Lookup.from_coverage(self.size, self.pixel, self.face, self.bary, margin, mode)
 
 
 def rasterized_lookup(texcoords, vt_faces, size: int, margin: int = 4,
@@ -99,11 +108,8 @@ def rasterized_lookup(texcoords, vt_faces, size: int, margin: int = 4,
     from .raster import rasterize
     pixel, face, bary = rasterize(np.asarray(texcoords)[vt_faces], size)
     pixel, first = np.unique(pixel, return_index=True)
-    face, bary = face[first], bary[first].astype(np.float32)
-    covered = np.zeros(size * size, bool)
-    covered[pixel] = True
-    passes = margin_passes(covered.reshape(size, size), margin, mode)
-    return Lookup(size, pixel, face, bary, *passes, margin, mode)
+    return Lookup.from_coverage(size, pixel, face[first], bary[first].astype(np.float32),
+                                margin, mode)
 
 
 def coverage_from_bake(face_image: np.ndarray, bary_image: np.ndarray, num_faces: int,

@@ -51,10 +51,7 @@ def _npz_arrays(path: str) -> dict:
                                else np.lib.format.read_array_header_2_0)
                 _, _, dtype = read_header(fh)
                 if dtype.hasobject:
-                    value = pickles.loads(fh.read(), f"{path}[{key}]")
-                    if isinstance(value, np.ndarray) and value.dtype.hasobject and value.size == 1:
-                        value = value.reshape(-1)[0]
-                    out[key] = value
+                    out[key] = pickles.loads(fh.read(), f"{path}[{key}]")
                     continue
             with zf.open(member) as fh:
                 out[key] = np.lib.format.read_array(fh, allow_pickle=False)
@@ -83,14 +80,6 @@ def read_model_arrays(path) -> dict:
     return data
 
 
-def _unwrap(value):
-    if isinstance(value, np.ndarray) and value.dtype.hasobject and value.size == 1:
-        value = value.reshape(-1)[0]
-    if isinstance(value, (pickles.ChumpyArray, pickles.SparseMatrix)):
-        value = value.to_array()
-    return value
-
-
 class _Checker:
     """Turns raw model arrays into checked float64/int64 arrays, with file-and-key errors."""
 
@@ -106,7 +95,7 @@ class _Checker:
                 self.fail(key, "this key to be present",
                           f"keys {sorted(str(k) for k in self.raw)}")
             return None
-        value = _unwrap(self.raw[key])
+        value = self.raw[key]
         try:
             arr = np.asarray(value)
         except Exception:  # pragma: no cover - defensive

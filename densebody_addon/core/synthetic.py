@@ -27,6 +27,7 @@ import numpy as np
 
 from . import pickles
 from .smpl import SMPL_PARENTS, SMPLModel
+from .uvmap import distinct_corners
 
 __all__ = ["SyntheticBody", "make_body", "write_basic_model_pkl", "write_hmr_pkl",
            "write_smplx_npz"]
@@ -475,12 +476,9 @@ def make_body(seed: int = 0, resolution: float = 1.0, uv_gap: float = 0.004) -> 
     corner_v = np.concatenate(polygons)
     # UVs on a 1e-6 grid: the float32 values survive OBJ's six decimals exactly.
     corner_t = np.round(np.concatenate(corner_uv), 6).astype(np.float32)
-    keys = np.rec.fromarrays([corner_v, corner_t[:, 0], corner_t[:, 1]])
-    uniq, inverse = np.unique(keys, return_inverse=True)
-    texcoords = np.stack([uniq["f1"], uniq["f2"]], axis=1).astype(np.float32)
-    vt_to_v = uniq["f0"].astype(np.int64)
+    texcoords, vt_to_v, corner_vt = distinct_corners(corner_v, corner_t)
     sizes = np.cumsum([0] + [len(p) for p in polygons])
-    polygon_vt = [inverse.reshape(-1)[a:b] for a, b in zip(sizes[:-1], sizes[1:])]
+    polygon_vt = [corner_vt[a:b] for a, b in zip(sizes[:-1], sizes[1:])]
 
     tris, tris_vt = [], []
     for poly, pvt in zip(polygons, polygon_vt):

@@ -307,7 +307,7 @@ class UVTemplate:
         return own
 
 
-def _distinct_corners(corner_v: np.ndarray, corner_uv: np.ndarray):
+def distinct_corners(corner_v: np.ndarray, corner_uv: np.ndarray):
     """UV vertices of corners: (texcoords, vt_to_v, corner -> vt) in the documented order."""
     uv = np.asarray(corner_uv, dtype=np.float32)
     keys = np.rec.fromarrays([corner_v.astype(np.int64), uv[:, 0], uv[:, 1]])
@@ -328,7 +328,7 @@ def build_template(num_vertices: int, loop_start: np.ndarray, loop_total: np.nda
     """
     loop_start, loop_total = np.asarray(loop_start), np.asarray(loop_total)
     corner_v = np.asarray(corner_v, dtype=np.int64)
-    texcoords, vt_to_v, corner_vt = _distinct_corners(corner_v, corner_uv)
+    texcoords, vt_to_v, corner_vt = distinct_corners(corner_v, corner_uv)
     if model_faces is None:
         faces, vt_faces = [], []
         for start, total in zip(loop_start, loop_total):
