@@ -91,24 +91,41 @@ def spd_solver(matrix):
 
 
 def _inverse_transpose(m):
-    """(..., 3, 3) -> (inverse transpose, determinant), by cofactors (elementwise: fast for
-    many small matrices, where ``np.linalg`` loops over them one by one)."""
-    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    cof = np.empty_like(m)
-    cof[..., 0, 0] = e * i - f * h
-    cof[..., 0, 1] = f * g - d * i
-    cof[..., 0, 2] = d * h - e * g
-    cof[..., 1, 0] = c * h - b * i
-    cof[..., 1, 1] = a * i - c * g
-    cof[..., 1, 2] = b * g - a * h
-    cof[..., 2, 0] = b * f - c * e
-    cof[..., 2, 1] = c * d - a * f
-    cof[..., 2, 2] = a * e - b * d
-    det = a * cof[..., 0, 0] + b * cof[..., 0, 1] + c * cof[..., 0, 2]
-    safe = np.where(np.abs(det) < 1e-300, 1e-300, det)
-    return cof / safe[..., None, None], det
+    """m (3, 3, ...) -> (inverse transpose (3, 3, ...), determinant (...)), by cofactors.
+
+    Components lead, so each is one contiguous array: elementwise work on many small matrices
+    at once (``np.linalg`` loops over them one by one).
+    """
+    (a, b, c), (d, e, f), (g, h, i) = m
+    cof = np.empty(m.shape, m.dtype)
+    np.subtract(e * i, f * h, out=cof[0, 0])
+    np.subtract(f * g, d * i, out=cof[0, 1])
+    np.subtract(d * h, e * g, out=cof[0, 2])
+    np.subtract(c * h, b * i, out=cof[1, 0])
+    np.subtract(a * i, c * g, out=cof[1, 1])
+    np.subtract(b * g, a * h, out=cof[1, 2])
+    np.subtract(b * f, c * e, out=cof[2, 0])
+    np.subtract(c * d, a * f, out=cof[2, 1])
+    np.subtract(a * e, b * d, out=cof[2, 2])
+    det = a * cof[0, 0] + b * cof[0, 1] + c * cof[0, 2]
+    cof /= np.where(np.abs(det) < 1e-300, 1e-300, det)
+    return cof, det
+
+
+def closest_rotation(m, iterations: int = 6):
+    """m (3, 3, ...) -> (the rotation nearest each m (3, 3, ...), which converged (...)).
+
+    Newton's polar iteration with determinant scaling (Higham); converged means orthogonal to
+    1e-6 with a positive determinant (a reflection or a rank-deficient m does not converge).
+    """
+    rot = np.ascontiguousarray(m)  # broadcasting can leave odd strides: 4x slower here
+    for _ in range(iterations):
+        inv_t, det = _inverse_transpose(rot)
+        size = np.abs(det)
+        gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
+        rot = 0.5 * (gamma * rot + inv_t / gamma)
+    inv_t, det = _inverse_transpose(rot)
+    return rot, (det > 0) & (np.abs(inv_t - rot).max(axis=(0, 1)) < 1e-6)
 
 
 class LeastSquaresResampler:
@@ -214,19 +231,11 @@ class LeastSquaresResampler:
         self.delta0 = (self.lap @ rest)[self.active]                               # (A, 3)
         self.rest = rest
         # Refinement rounds only change the right-hand side on active vertices, and only
-        # undetermined vertices move: a round solves with the (small) block of those. Up to a
-        # few thousand of them, a dense inverse (scipy's BLAS) is faster than sparse solves.
-        block = self._system[self.refined][:, self.refined]
-        self.inverse_uu = None
-        if len(self.refined) == nv:
-            self.solve_uu = self.solve_system
-        elif len(self.refined) <= 5000:
-            import scipy.linalg
-            # lam folded in; float32 is plenty for a correction of a few millimetres
-            self.inverse_uu = np.asfortranarray(self.lam * scipy.linalg.inv(block.toarray()),
-                                                dtype=np.float32)
-        else:
-            self.solve_uu = spd_solver(block)
+        # undetermined vertices move: a round solves with the (smaller, sparser) block of those.
+        # (A dense inverse of the block was tried: it only wins from about 150 right-hand sides
+        # on, and reading its 35 MB made small batches 5x slower.)
+        self.solve_uu = (self.solve_system if len(self.refined) == nv else
+                         spd_solver(self._system[self.refined][:, self.refined]))
         self.lap_t_ua = self.lap_t[self.refined][:, self.active].tocsr()
         self.lap_act = self.lap[self.active].tocsr()
 
@@ -239,57 +248,57 @@ class LeastSquaresResampler:
 
     def _rest_delta_now(self, x):
         """Rest Laplacian coordinates of the active vertices, turned and scaled like their
-        clusters in x (V, N, 3). Returns (A, N, 3).
+        clusters in x (V, N, 3). Returns (A, N, 3) and which clusters had a rotation (A, N).
 
         Per cluster: the rotation closest to the covariance of current vs rest edges (plus the
-        mean normals, so that it has full rank), by Newton's polar iteration; the scale from
-        the edges.
+        mean normals, so that it has full rank); the scale from the edges.
         """
         n = x.shape[1]
-        flat = x.reshape(len(x), -1)
-        ring = (self.edge_cov @ flat).reshape(3, -1, n, 3).transpose(1, 2, 3, 0)  # (C, N, 3, 3)
-        weight = np.sqrt(np.sum(ring * ring, axis=(2, 3)))[..., None, None]
+        # (3C, V) @ (V, N*3) -> [rest component k, cluster, map, current component i]; the
+        # 3x3 components lead from here on (contiguous (C, N) arrays, see _inverse_transpose)
+        ring = (self.edge_cov @ x.reshape(len(x), -1)).reshape(3, -1, n, 3)
+        ring = np.ascontiguousarray(ring.transpose(3, 0, 1, 2))                  # (3, 3, C, N)
+        weight = np.sqrt(np.sum(ring * ring, axis=(0, 1)))                        # (C, N)
         # ring ~ s R on the rest tangent plane, so R n0 ~ (ring t1) x (ring t2)
-        images = np.einsum("cnij,ckj->cnki", ring, self.rest_tangents)          # (C, N, 2, 3)
-        normal_now = np.cross(images[:, :, 0], images[:, :, 1])
-        normal_now /= np.maximum(np.linalg.norm(normal_now, axis=2, keepdims=True), 1e-30)
-        cov = ring + weight * (normal_now[..., :, None] * self.rest_normals[:, None, None, :])
-        rot = cov / np.maximum(weight, 1e-30)
-        for _ in range(6):  # Newton's polar iteration with determinant scaling (Higham)
-            inv_t, det = _inverse_transpose(rot)
-            size = np.abs(det)
-            gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
-            gamma = gamma[..., None, None]
-            rot = 0.5 * (gamma * rot + inv_t / gamma)
-        inv_t, det = _inverse_transpose(rot)
-        good = (det > 0) & (np.abs(inv_t - rot).max(axis=(2, 3)) < 1e-6)    # orthogonal
-        scale = np.einsum("cnij,cnij->cn", rot, ring) / np.maximum(self.rest_ring, 1e-30)[:, None]
-        turned = rot * np.where(good, scale, 0.0)[..., None, None]             # (C, N, 3, 3)
-        per_vertex = np.repeat(turned, self.cluster_counts, axis=0)               # (A, N, 3, 3)
-        return (np.einsum("anij,aj->ani", per_vertex, self.delta0),
-                np.repeat(good, self.cluster_counts, axis=0))
+        t1, t2 = self.rest_tangents[:, 0].T[:, :, None], self.rest_tangents[:, 1].T[:, :, None]
+        normal_now = np.cross(np.sum(ring * t1, axis=1), np.sum(ring * t2, axis=1), axis=0)
+        normal_now /= np.maximum(np.sqrt(np.sum(normal_now ** 2, axis=0)), 1e-30)
+        rest_n = self.rest_normals.T[:, :, None]                                  # (3, C, 1)
+        cov = ring + weight * (normal_now[:, None] * rest_n[None])
+        rot, good = closest_rotation(cov / np.maximum(weight, 1e-30))
+        scale = np.sum(rot * ring, axis=(0, 1)) / np.maximum(self.rest_ring, 1e-30)[:, None]
+        turned = rot * np.where(good, scale, 0.0)                                # (3, 3, C, N)
+        per_vertex = np.repeat(turned, self.cluster_counts, axis=2)               # (3, 3, A, N)
+        delta0 = self.delta0.T[:, :, None]                                        # (3, A, 1)
+        out = np.stack([np.sum(per_vertex[i] * delta0, axis=0) for i in range(3)], axis=2)
+        return out, np.repeat(good, self.cluster_counts, axis=0)
 
-    def _lam_solve_uu(self, rhs):
-        """A_UU^-1 (lam' rhs)."""
-        if self.inverse_uu is None:
-            return self.solve_uu(self.lam * rhs)
-        from scipy.linalg import blas  # scipy's BLAS: NumPy 1.26's misreads some CPUs
-        return blas.sgemm(1.0, self.inverse_uu, np.asfortranarray(rhs, dtype=np.float32))
+    def _right_hand_sides(self, maps):
+        """R^T M: maps (N, S, S, C) -> (V, N*C) float64, Fortran order (what the solvers take).
 
-    def _solve(self, rhs, n, ch):
-        return self.solve_system(rhs).reshape(self.num_vertices, n, ch)
+        In chunks of 8 maps, so that the pixel rows, their float64 copy and the product stay in
+        the cache (a third faster than one pass over the batch here).
+        """
+        n, s, _, ch = maps.shape
+        pixel_major = maps.transpose(1, 2, 0, 3)         # what position_map returns is a view
+        if pixel_major.flags.c_contiguous:               # of this, so rows come out directly
+            flat = pixel_major.reshape(s * s, n * ch)
+            rows = self.pixels
+        else:
+            flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
+            flat = flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
+            rows = slice(None)
+        out = np.empty((self.num_vertices, n * ch), order="F")
+        step = 8 * ch
+        for c in range(0, n * ch, step):
+            out[:, c:c + step] = self.rows_t @ flat[rows, c:c + step].astype(np.float64)
+        return out
 
     def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
         """maps (N, S, S, C) -> (N, V, C) float64."""
         n, s, _, ch = maps.shape
-        pixel_major = maps.transpose(1, 2, 0, 3)         # what position_map returns is a view
-        if pixel_major.flags.c_contiguous:               # of this, so rows come out directly
-            flat = pixel_major.reshape(s * s, n * ch)[self.pixels]
-        else:
-            flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
-            flat = flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
-        base = self.rows_t @ flat.astype(np.float64)
-        x = self._solve(base, n, ch)                                            # (V, N, C)
+        x = np.ascontiguousarray(self.solve_system(self._right_hand_sides(maps)))
+        x = x.reshape(self.num_vertices, n, ch)
         if self.rest is not None and ch == 3 and len(self.refined):
             act, und = self.active, self.refined
             for _ in range(iterations):
@@ -297,5 +306,5 @@ class LeastSquaresResampler:
                 turned, good = self._rest_delta_now(x)
                 change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
                 rhs = self.lap_t_ua @ change.reshape(len(act), -1)
-                x[und] += self._lam_solve_uu(rhs).reshape(len(und), n, ch)
+                x[und] += self.solve_uu(self.lam * rhs).reshape(len(und), n, ch)
         return x.transpose(1, 0, 2)

@@ -172,3 +172,33 @@ def test_both_sparse_solvers_give_the_same_vertices(small_body, small_model, rng
     slow = _template(small_body, [size])
     b = slow.resample(slow.position_map(verts, size), size)
     np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_closest_rotation_matches_the_svd_polar_factor(rng):
+    from densebody_addon.core.resample import closest_rotation
+    m = rng.normal(size=(500, 3, 3))
+    m[np.linalg.det(m) < 0, :, 0] *= -1                       # proper: a rotation exists
+    m[:50] = np.eye(3) + 0.05 * rng.normal(size=(50, 3, 3))   # near rotations, as in use
+    u, _, vt = np.linalg.svd(m)
+    reference = u @ vt
+    rot, good = closest_rotation(np.moveaxis(m, 0, -1))       # components lead: (3, 3, N)
+    rot = np.moveaxis(rot, -1, 0)
+    sigma = np.linalg.svd(m, compute_uv=False)
+    well = sigma[:, 2] / sigma[:, 0] > 1e-2                    # Newton needs no rank loss
+    assert good[well].all()
+    np.testing.assert_allclose(rot[well], reference[well], atol=1e-9)
+    mirrored = m[:5] * np.array([1, 1, -1.0])                  # det < 0: no rotation is close
+    assert not closest_rotation(np.moveaxis(mirrored, 0, -1))[1].any()
+
+
+def test_batches_resample_like_single_maps(small_body, small_model, rng):
+    """Chunked right-hand sides and views vs copies of a batch give the same vertices."""
+    size = 64
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(11, 72)) * 0.3).vertices.astype(np.float64)
+    maps = t.position_map(verts, size)                         # a pixel-major view
+    batch = t.resample(maps, size)
+    copied = t.resample(np.ascontiguousarray(maps), size)
+    np.testing.assert_allclose(batch, copied, atol=1e-12)
+    for i in (0, 7, 8, 10):                                    # both sides of a chunk edge
+        np.testing.assert_allclose(batch[i], t.resample(maps[i], size), atol=1e-9)
