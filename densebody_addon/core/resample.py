@@ -121,15 +121,24 @@ def closest_rotation(m, iterations: int = 6):
 
     Newton's polar iteration with determinant scaling (Higham); converged means orthogonal to
     1e-6 with a positive determinant (a reflection or a rank-deficient m does not converge).
+    Works through the matrices in blocks that keep the iteration's temporaries in the cache
+    (3x faster than all at once for 100 k matrices here).
     """
-    rot = np.ascontiguousarray(m)  # broadcasting can leave odd strides: 4x slower here
-    for _ in range(iterations):
-        inv_t, det = _inverse_transpose(rot)
-        size = np.abs(det)
-        gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
-        rot = 0.5 * (gamma * rot + inv_t / gamma)
-    inv_t, det = _inverse_transpose(rot)
-    return rot, (det > 0) & (np.abs(inv_t - rot).max(axis=(0, 1)) < 1e-6)
+    flat = m.reshape(3, 3, -1)
+    rot = np.empty(flat.shape)
+    good = np.empty(flat.shape[2], bool)
+    block = 8192
+    for b in range(0, flat.shape[2], block):
+        r = np.ascontiguousarray(flat[:, :, b:b + block])  # broadcasting leaves odd strides
+        for _ in range(iterations):
+            inv_t, det = _inverse_transpose(r)
+            size = np.abs(det)
+            gamma = np.where(size > 1e-300, np.maximum(size, 1e-300) ** (-1.0 / 3.0), 1.0)
+            r = 0.5 * (gamma * r + inv_t / gamma)
+        inv_t, det = _inverse_transpose(r)
+        rot[:, :, b:b + block] = r
+        good[b:b + block] = (det > 0) & (np.abs(inv_t - r).max(axis=(0, 1)) < 1e-6)
+    return rot.reshape(m.shape), good.reshape(m.shape[2:])
 
 
 class LeastSquaresResampler:
@@ -146,6 +155,12 @@ class LeastSquaresResampler:
     All factorisations are made once and reused for every map and round. ``threads``: how many
     threads compute R^T M (default: the cores, at most 4); the solves run on one.
     """
+
+    # Rotations are estimated per cluster of active vertices: one cell of a grid with this many
+    # cells along the rest mesh's longest side (7 cm for a body; e.g. a hand). Measured at 128,
+    # 256 and 512 on float, 16- and 8-bit maps: 25 beat 50 (noisier rotations) everywhere and
+    # took a third of the time on 8-bit maps; 15 began to lose at 512.
+    cluster_cells = 25
 
     def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,
                  rest_vertices=None, threads: int = None):
@@ -203,9 +218,8 @@ class LeastSquaresResampler:
         active[ei[refined[ej]]] = True
         self.refined = np.flatnonzero(refined)
         self.active = np.flatnonzero(active)
-        # Rotations are estimated per cluster: active vertices in one cell of a grid over the
-        # rest mesh (about 1/50 of its size), e.g. a finger tip, moving nearly rigidly.
-        cell = np.ptp(rest, axis=0).max() / 50.0
+        # clusters (see cluster_cells) move nearly rigidly
+        cell = np.ptp(rest, axis=0).max() / self.cluster_cells
         keys = np.floor(rest[self.active] / cell).astype(np.int64)
         _, cluster = np.unique(keys, axis=0, return_inverse=True)
         cluster = cluster.reshape(-1)
