@@ -206,6 +206,16 @@ def seed_solve_seconds_per_pixel(template, size, samples=60):
     return (time.perf_counter() - start) / samples
 
 
+def textbook_lsq(template, maps, size):
+    """The plain way to the same 0-round lsq answer: build R^T M, solve with scipy's spsolve."""
+    from scipy.sparse.linalg import spsolve
+    solver = template._resamplers[(size, 1e-6)]
+    n = len(maps)
+    flat = np.take(maps.reshape(n, size * size, 3), solver.pixels, axis=1)
+    rhs = solver.rows_t @ flat.transpose(1, 0, 2).reshape(len(solver.pixels), -1).astype(float)
+    return spsolve(solver._system.tocsc(), rhs).reshape(-1, n, 3).transpose(1, 0, 2)
+
+
 def maps_speed_section(body):
     from densebody_addon.blender import bake, scene
     from densebody_addon.core import uvmap
@@ -233,10 +243,22 @@ def maps_speed_section(body):
             f"| position maps 256x256 float32, batch 64 | {1 / t_maps:,.0f} maps/s | | |",
             f"| position maps 256x256 float32, one map | {1 / t_maps1:,.0f} maps/s | | |"]
     t.resample(maps[:2], 256)  # factorise once
+    t_textbook = median_time(lambda: textbook_lsq(t, maps, 256), min_reps=3, min_seconds=0) / 64
     for it in (0, 1, 2):
         t_lsq = median_time(lambda: t.resample(maps, 256, iterations=it), min_reps=3) / 64
+        base = (f"textbook: scipy `spsolve` of the same normal equations per call "
+                f"(factorises each time): {1 / t_textbook:,.1f} maps/s") if it == 0 else ""
+        ratio = f"{t_textbook / t_lsq:,.0f}x" if it == 0 else ""
         rows.append(f"| resample lsq, {it} refinement rounds{' (default)' if it == 1 else ''}, "
-                    f"batch 64 | {1 / t_lsq:,.0f} maps/s | | |")
+                    f"batch 64 | {1 / t_lsq:,.0f} maps/s | {base} | {ratio} |")
+    t_one = median_time(lambda: t.resample(maps[0], 256))
+    rows.append(f"| resample lsq (default), one map | {t_one * 1e3:.1f} ms ({1 / t_one:,.0f} maps/s) "
+                f"| | |")
+    enc8 = t.position_map(frames, 256, encoding="bbox").quantized(8)
+    t.resample(enc8.decode()[:1], 256, lam=0.1)
+    t_png8 = median_time(lambda: t.resample(enc8, 256), min_reps=3) / 64
+    rows.append(f"| resample lsq of 8-bit maps (default lam 0.1: every vertex smoothed and "
+                f"refined), batch 64 | {1 / t_png8:,.0f} maps/s | | |")
     t_bil = median_time(lambda: t.resample(maps, 256, "bilinear"), min_reps=3) / 64
     t_db = median_time(lambda: t.resample(maps, 256, "densebody"), min_reps=3) / 64
     rows.append(f"| resample bilinear / densebody, batch 64 | {1 / t_bil:,.0f} / "
