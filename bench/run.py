@@ -40,8 +40,9 @@ def peak_bytes(func):
     return peak
 
 
-def lbs_figures(body):
-    """bodies/s of ours and of the baseline at batch 1, 64, 512, and the memory growth."""
+def lbs_figures(body, with_baseline=True):
+    """bodies/s of ours and of the baseline (or nan) at batch 1, 64, 512, and the memory
+    growth."""
     model = body.model()
     baseline = TextbookLBS(model)
     rng = np.random.default_rng(0)
@@ -50,10 +51,13 @@ def lbs_figures(body):
         pose = (rng.normal(size=(n, 72)) * 0.3).astype(np.float32)
         betas = rng.normal(size=(n, 10)).astype(np.float32)
         ours = median_time(lambda: model.forward(pose, betas))
-        base = median_time(lambda: baseline.forward(pose, betas))
-        got = model.forward(pose, betas).vertices
-        assert np.abs(got - baseline.forward(pose, betas)[0]).max() < 1e-4
-        rows.append((n, n / ours, n / base))
+        if with_baseline:
+            base = n / median_time(lambda: baseline.forward(pose, betas), min_reps=3)
+            got = model.forward(pose, betas).vertices
+            assert np.abs(got - baseline.forward(pose, betas)[0]).max() < 1e-4
+        else:
+            base = float("nan")
+        rows.append((n, n / ours, base))
     mem = {}
     for n in (64, 512):
         pose = np.zeros((n, 72), np.float32)
@@ -71,35 +75,48 @@ LBS_ENVS = [  # label, interpreter, extra environment
 ]
 
 
-def lbs_section(body):
+def lbs_section(body, runs=3):
+    """Each environment in its own process, ``runs`` times, interleaved: this VM's speed drifts
+    by up to 2x over a minute, so one process per environment says more about the minute than
+    about the environment."""
     import json
-    results = []
-    for label, python, extra in LBS_ENVS:
-        if not os.path.exists(python):
-            continue
-        env = dict(os.environ, **extra)
-        out = subprocess.run([python, os.path.abspath(__file__), "--lbs-json"], env=env,
-                             capture_output=True, text=True, check=True)
-        results.append((label, json.loads(out.stdout.strip().splitlines()[-1])))
-    nv = results[0][1]["nv"]
+    by_env = {}
+    for run in range(runs):
+        for label, python, extra in LBS_ENVS:
+            if not os.path.exists(python):
+                continue
+            env = dict(os.environ, **extra)
+            flags = ["--lbs-json"] + (["--no-baseline"] if run else [])
+            out = subprocess.run([python, os.path.abspath(__file__)] + flags, env=env,
+                                 capture_output=True, text=True, check=True)
+            by_env.setdefault(label, []).append(json.loads(out.stdout.strip().splitlines()[-1]))
+    nv = next(iter(by_env.values()))[0]["nv"]
     lines = ["## LBS forward pass (float32, synthetic body of real size)", "",
-             f"{nv} vertices, 24 joints, 10 betas, 207 pose correctives. Median of repeated "
-             "runs. Baseline: the textbook NumPy port of smplx's `lbs` (einsum for blend shapes "
-             "and skinning), same process, same inputs. Each environment is its own process.", "",
+             f"{nv} vertices, 24 joints, 10 betas, 207 pose correctives. Each environment in "
+             f"its own process, {runs} processes each, interleaved; a figure is the median over "
+             "the processes of each one's median, with the range over processes in brackets. "
+             "Baseline: the textbook NumPy port of smplx's `lbs` (einsum for blend shapes "
+             "and skinning), in the first process of each environment, same inputs.", "",
              "| environment | batch | ours (bodies/s) | textbook NumPy (bodies/s) | speed-up |",
              "|---|---:|---:|---:|---:|"]
-    for label, res in results:
-        for n, ours, base in res["rows"]:
-            lines.append(f"| {label} ({res['blas']}) | {n} | {ours:,.0f} | {base:,.0f} | "
-                         f"{ours / base:.1f}x |")
+    best = 0.0
+    for label, results in by_env.items():
+        for i, n in enumerate(r[0] for r in results[0]["rows"]):
+            ours = np.array([res["rows"][i][1] for res in results])
+            base = results[0]["rows"][i][2]
+            ratio = np.median(ours) / base
+            lines.append(f"| {label} ({results[0]['blas']}) | {n} | {np.median(ours):,.0f} "
+                         f"[{ours.min():,.0f}-{ours.max():,.0f}] | {base:,.0f} | "
+                         f"{ratio:.1f}x |")
+            if n == 64:
+                best = max(best, float(np.median(ours)))
     lines.append("")
-    for label, res in results:
-        mem = {int(k): v for k, v in res["mem"].items()}
+    for label, results in by_env.items():
+        mem = {int(k): v for k, v in results[0]["mem"].items()}
         per_body = (mem[512] - mem[64]) / (512 - 64)
         lines.append(f"- memory, {label}: peak traced per call {mem[64] / 1e6:.1f} MB at batch 64, "
                      f"{mem[512] / 1e6:.1f} MB at 512: {per_body / 1e3:.0f} kB per body "
                      f"({per_body / (nv * 12):.1f}x its {nv * 12 / 1e3:.0f} kB of output), linear.")
-    best = max(res["rows"][1][1] for _, res in results)
     lines += ["", f"Goal: >= 4,000 bodies/s at batch 64. Best environment: {best:,.0f} bodies/s "
               f"({'met' if best >= 4000 else 'NOT met'})."]
     return lines
@@ -327,11 +344,12 @@ def main():
     parser.add_argument("--out", default=None)
     parser.add_argument("--only", nargs="*", choices=sorted(SECTIONS))
     parser.add_argument("--lbs-json", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--no-baseline", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     body = synthetic.make_body(seed=0)
     if args.lbs_json:
         import json
-        print(json.dumps(lbs_figures(body)))
+        print(json.dumps(lbs_figures(body, with_baseline=not args.no_baseline)))
         return
     lines = ["# Benchmarks", "", f"Machine: {machine()}.",
              f"Date: {datetime.date.today().isoformat()}. Produced by `make bench`.", ""]
