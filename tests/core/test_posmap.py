@@ -202,3 +202,23 @@ def test_batches_resample_like_single_maps(small_body, small_model, rng):
     np.testing.assert_allclose(batch, copied, atol=1e-12)
     for i in (0, 7, 8, 10):                                    # both sides of a chunk edge
         np.testing.assert_allclose(batch[i], t.resample(maps[i], size), atol=1e-9)
+
+
+def test_regulariser_left_out_where_pixels_decide_keeps_the_minimiser(small_body, small_model,
+                                                                       rng):
+    """lsq factorises only the Laplacian rows near undetermined vertices; the textbook system
+    with every row, solved by scipy's spsolve, gives the same vertices."""
+    from scipy.sparse.linalg import spsolve
+    from densebody_addon.core import resample as rs
+    size = 64
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices.astype(np.float64)
+    maps = t.position_map(verts, size)
+    solver = rs.LeastSquaresResampler(t.lookup(size), t.faces, t.num_vertices)
+    assert not solver.smooths_all and (~solver.determined).any()
+    lap = rs.umbrella_laplacian(t.faces, t.num_vertices)
+    full = (solver.rows.T @ solver.rows + solver.lam * (lap.T @ lap)).tocsc()
+    assert solver._system.nnz < full.nnz                       # rows were left out
+    flat = maps.reshape(2, -1, 3)[:, solver.pixels].transpose(1, 0, 2).reshape(-1, 6)
+    reference = spsolve(full, solver.rows.T @ flat).reshape(-1, 2, 3).transpose(1, 0, 2)
+    np.testing.assert_allclose(solver(maps, iterations=0), reference, atol=1e-6)
