@@ -288,7 +288,7 @@ def maps_speed_section(body):
                 f"{t_setup:.2f} s | | |")
     return ["## UV position maps: speed", "",
             "Real-size synthetic body; posed frames; median of repeated runs. Position maps are "
-            "one sparse product (scipy's, single-threaded: one core) per chunk of 8 maps, "
+            "one sparse product (scipy's, single-threaded: one core) per chunk of 16 maps, "
             "written pixel-major; batch 64 is slower per map because its 50 MB output no longer "
             "fits the cache (see the notes).", "",
             "| step | ours | baseline in the same run | ratio |", "|---|---:|---|---:|"] + rows + [

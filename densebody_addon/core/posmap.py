@@ -186,38 +186,53 @@ def gather(lookup: Lookup, faces: np.ndarray, values: np.ndarray, background: fl
     (N, S, S, C): no transpose is paid for (for N = 1 it is contiguous; use
     ``np.ascontiguousarray`` on a batch to have each map contiguous). NumPy gathers whole rows
     along the first axis far faster than along the others, and with ``sparse`` (the scipy
-    matrix of :func:`pixel_rows` and its pixels) the map is one sparse product.
+    matrix of :func:`image_rows`) the map is one sparse product per chunk of maps.
     """
     n, nv, ch = values.shape
     s = lookup.size
     vals = np.ascontiguousarray(values.transpose(1, 0, 2)).reshape(nv, n * ch)   # (V, N*C)
+    if sparse is not None:
+        out = np.empty((s * s, n * ch), dtype=values.dtype)
+        # 16 maps of 3 floats are 3 whole cache lines of a pixel's row; written as plain
+        # slices (every pixel has a row) this beat scattering 8 maps into the covered pixels
+        # by 1.3-1.4x at batch 8 and 64
+        for a in range(0, n, 16):
+            cols = slice(a * ch, min(n, a + 16) * ch)
+            out[:, cols] = sparse @ np.ascontiguousarray(vals[:, cols])
+        if background != 0:
+            out[~lookup.mask.reshape(-1)] = background
+        return out.reshape(s, s, n, ch).transpose(2, 0, 1, 3)
     out = np.empty((s * s + 1, n * ch), dtype=values.dtype)                  # last row: none
     out[~np.append(lookup.mask.reshape(-1), True)] = background
     out[s * s] = 0
-    if sparse is not None:
-        rows, pixels = sparse
-        for a in range(0, n, 8):  # chunks of maps keep the product's output in cache
-            cols = slice(a * ch, min(n, a + 8) * ch)
-            out[pixels, cols] = rows @ np.ascontiguousarray(vals[:, cols])
-    else:
-        corner = faces[lookup.face]                                          # (P, 3)
-        bary = lookup.bary.astype(values.dtype)
-        acc = vals[corner[:, 0]] * bary[:, 0, None]
-        for k in (1, 2):
-            part = vals[corner[:, k]]
-            part *= bary[:, k, None]
-            acc += part
-        out[lookup.pixel] = acc
-        nbr = np.where(lookup.margin_nbr < 0, s * s, lookup.margin_nbr)
-        coef = lookup.margin_coef.astype(values.dtype)
-        for a, b in zip(lookup.margin_offsets[:-1], lookup.margin_offsets[1:]):
-            mix = out[nbr[a:b, 0]] * coef[a:b, 0, None]
-            for k in range(1, 8):
-                part = out[nbr[a:b, k]]
-                part *= coef[a:b, k, None]
-                mix += part
-            out[lookup.margin_pixel[a:b]] = mix
+    corner = faces[lookup.face]                                          # (P, 3)
+    bary = lookup.bary.astype(values.dtype)
+    acc = vals[corner[:, 0]] * bary[:, 0, None]
+    for k in (1, 2):
+        part = vals[corner[:, k]]
+        part *= bary[:, k, None]
+        acc += part
+    out[lookup.pixel] = acc
+    nbr = np.where(lookup.margin_nbr < 0, s * s, lookup.margin_nbr)
+    coef = lookup.margin_coef.astype(values.dtype)
+    for a, b in zip(lookup.margin_offsets[:-1], lookup.margin_offsets[1:]):
+        mix = out[nbr[a:b, 0]] * coef[a:b, 0, None]
+        for k in range(1, 8):
+            part = out[nbr[a:b, k]]
+            part *= coef[a:b, k, None]
+            mix += part
+        out[lookup.margin_pixel[a:b]] = mix
     return out[:s * s].reshape(s, s, n, ch).transpose(2, 0, 1, 3)
+
+
+def image_rows(lookup: Lookup, faces: np.ndarray, num_vertices: int, dtype=np.float64):
+    """:func:`pixel_rows` with a row for every pixel of the image (empty where the map has no
+    value): (S * S, V) scipy CSR of ``dtype``; ``map.reshape(-1, C) == rows @ values`` there."""
+    import scipy.sparse as sp
+    rows, pixels = pixel_rows(lookup, faces, num_vertices)
+    coo = rows.tocoo()
+    return sp.csr_matrix((coo.data.astype(dtype), (pixels[coo.row], coo.col)),
+                         shape=(lookup.size ** 2, num_vertices))
 
 
 def pixel_rows(lookup: Lookup, faces: np.ndarray, num_vertices: int):

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .posmap import EncodedMaps, Lookup, MissingLookupError, encode, gather, pixel_rows
+from .posmap import EncodedMaps, Lookup, MissingLookupError, encode, gather, image_rows
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -229,8 +229,8 @@ class UVTemplate:
         key = ("rows", size, np.dtype(dtype).name)
         if key not in self._resamplers:
             try:
-                rows, pixels = pixel_rows(self.lookup(size), self.faces, self.num_vertices)
-                self._resamplers[key] = (rows.astype(dtype).tocsr(), pixels)
+                self._resamplers[key] = image_rows(self.lookup(size), self.faces,
+                                                   self.num_vertices, dtype)
             except ImportError:
                 self._resamplers[key] = None
         return self._resamplers[key]

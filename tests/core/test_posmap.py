@@ -89,6 +89,20 @@ def test_gather_equals_the_sparse_rows(small_body, small_model, rng):
         np.testing.assert_allclose(maps[k].reshape(-1, 3)[pixels], rows @ verts[k], atol=2e-6)
 
 
+def test_sparse_product_and_numpy_gather_make_the_same_maps(small_body, small_model, rng):
+    """The scipy path (whole-image rows, chunks of 16 maps) and the NumPy gather without scipy
+    agree, background included, across a chunk edge."""
+    size = 64
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(17, 72)) * 0.3).vertices
+    table = t.lookup(size)
+    rows = posmap.image_rows(table, t.faces, t.num_vertices, np.float32)
+    fast = posmap.gather(table, t.faces, verts, -1.0, rows)
+    slow = posmap.gather(table, t.faces, verts, -1.0)
+    np.testing.assert_allclose(fast, slow, atol=2e-6)
+    assert np.all(fast[:, ~table.mask] == -1.0)
+
+
 def test_encodings_keep_what_decodes_them(small_body, small_model, rng):
     size = 64
     t = _template(small_body, [size])
