@@ -314,6 +314,16 @@ class SyntheticBody:
                          {"cocoplus": self.cocoplus_regressor}, source="synthetic")
 
     @property
+    def vert_sym_idxs(self) -> np.ndarray:
+        """(V,) the vertex nearest each vertex's mirror image in x (the official pkl's key)."""
+        mirrored = self.v_template * np.array([-1.0, 1.0, 1.0])
+        out = np.empty(len(mirrored), np.int64)
+        for a in range(0, len(mirrored), 512):
+            d = np.sum((mirrored[a:a + 512, None] - self.v_template[None]) ** 2, axis=2)
+            out[a:a + 512] = np.argmin(d, axis=1)
+        return out
+
+    @property
     def kintree_table(self) -> np.ndarray:
         table = np.array([self.parents, np.arange(24)], dtype=np.int64)
         table[0, 0] = 4294967295
@@ -513,6 +523,7 @@ def write_basic_model_pkl(body: SyntheticBody, path) -> None:
         "J_regressor_prior": j_reg, "f": body.faces.astype(np.uint32),
         "J_regressor": j_reg, "kintree_table": body.kintree_table, "J": body.joints,
         "weights_prior": body.weights, "weights": body.weights, "posedirs": body.posedirs,
+        "vert_sym_idxs": body.vert_sym_idxs,
         "pose_training_info": {"sigma_deg": 0, "pose_prior_weight": 0},
         "bs_style": "lbs", "v_template": body.v_template,
         "shapedirs": pickles.ChumpyArray(body.shapedirs), "bs_type": "lrotmin",

@@ -117,3 +117,18 @@ def test_writers_produce_files_that_load(tmp_path, small_body):
     assert b"chumpy.ch" in raw and b"J_regressor_prior" in raw and b"bs_style" in raw
     m = smpl.load_model(tmp_path / "m.pkl")
     np.testing.assert_array_equal(m.faces, small_body.faces)
+
+
+def test_basic_model_pkl_has_the_official_keys(tmp_path, small_body):
+    """Every key of the official basicModel pkl is there (the loader must pass over the ones it
+    does not use), and vert_sym_idxs pairs each vertex with its mirror image."""
+    from densebody_addon.core import pickles
+    synthetic.write_basic_model_pkl(small_body, tmp_path / "m.pkl")
+    data = pickles.load(tmp_path / "m.pkl")
+    assert set(data) == {"J_regressor_prior", "f", "J_regressor", "kintree_table", "J",
+                         "weights_prior", "weights", "vert_sym_idxs", "posedirs",
+                         "pose_training_info", "bs_style", "v_template", "shapedirs", "bs_type"}
+    sym = np.asarray(data["vert_sym_idxs"])
+    v = small_body.v_template
+    assert np.array_equal(sym[sym], np.arange(len(v)))
+    np.testing.assert_allclose(v[sym] * [-1, 1, 1], v, atol=1e-9)
