@@ -65,6 +65,22 @@ def test_obj_export_round_trip_gives_the_same_template(small_fbx, small_body, tm
     _assert_same_as_generator(tpl, small_body)
 
 
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None, reason="Debian's blender is not installed")
+def test_obj_round_trip_under_debian_blender(small_fbx, small_body, tmp_path):
+    """The OBJ written by Blender 5.0 gives the generator's template under Blender 3.4.1 too
+    (its OBJ importer is another operator)."""
+    importer.import_mesh(small_fbx[0])
+    obj_path = tmp_path / "body_template.obj"
+    bpy.ops.wm.obj_export(filepath=str(obj_path), export_selected_objects=False, export_uv=True,
+                          export_normals=False, export_materials=False, apply_modifiers=False)
+    out = tmp_path / "t.npz"
+    proc = run_script("uv_template.py", "--mesh", obj_path, "--smpl", small_fbx[1], "--out", out,
+                      blender=True)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    _assert_same_as_generator(uvmap.UVTemplate.load(out), small_body)
+
+
 def test_blend_file_is_accepted(small_fbx, small_body, tmp_path):
     importer.import_mesh(small_fbx[0])
     blend = tmp_path / "body.blend"
