@@ -36,13 +36,7 @@ def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
         return
     if ext == ".png" and bits not in (8, 16):
         raise ValueError(f"PNG bit depth must be 8 or 16, not {bits}")
-    h, w, _ = rgb.shape
-    img = bpy.data.images.new("densebody_map", w, h, alpha=False,
-                              float_buffer=not (ext == ".png" and bits == 8))
-    img.colorspace_settings.name = "Non-Color"
-    rgba = np.ones((h, w, 4), np.float32)
-    rgba[..., :3] = rgb[::-1]
-    img.pixels.foreach_set(rgba.ravel())
+    img = image_from_array("densebody_map", rgb, float_buffer=not (ext == ".png" and bits == 8))
     scene = bpy.context.scene
     settings = scene.render.image_settings
     settings.file_format = FORMATS[ext]
@@ -64,6 +58,31 @@ def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
     os.replace(tmp, path)
 
 
+def image_from_array(name, rgb: np.ndarray, float_buffer: bool = True, image=None):
+    """A ``Non-Color`` Blender image holding rgb (H, W, 3) (row 0 at the top); ``image``: an
+    existing one to overwrite (resized when needed)."""
+    rgb = np.asarray(rgb, np.float32)
+    h, w, _ = rgb.shape
+    if image is None:
+        image = bpy.data.images.new(name, w, h, alpha=False, float_buffer=float_buffer)
+    elif tuple(image.size) != (w, h):
+        image.scale(w, h)
+    image.colorspace_settings.name = "Non-Color"
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb[::-1]
+    image.pixels.foreach_set(rgba.ravel())
+    image.update()
+    return image
+
+
+def image_to_array(image) -> np.ndarray:
+    """(H, W, 3) float32 of a Blender image, row 0 at the top."""
+    w, h = image.size
+    px = np.empty(w * h * image.channels, np.float32)
+    image.pixels.foreach_get(px)
+    return px.reshape(h, w, image.channels)[::-1, :, :3].copy()
+
+
 def load_image(path) -> np.ndarray:
     """Read an image written by :func:`save_image` (or any PNG/EXR) as (H, W, 3) float32."""
     path = os.fspath(path)
@@ -75,10 +94,7 @@ def load_image(path) -> np.ndarray:
     img = bpy.data.images.load(path, check_existing=False)
     try:
         img.colorspace_settings.name = "Non-Color"
-        w, h = img.size
-        px = np.empty(w * h * img.channels, np.float32)
-        img.pixels.foreach_get(px)
-        return px.reshape(h, w, img.channels)[::-1, :, :3].copy()
+        return image_to_array(img)
     finally:
         bpy.data.images.remove(img)
 

@@ -1,13 +1,16 @@
 """Blender properties, operators and panels; registered by ``densebody_addon.register``."""
 
-_modules = []
+
+def _modules():
+    from . import operators, panels, properties
+    return [properties, operators, panels]
 
 
 def register():
-    for module in _modules:
+    for module in _modules():
         module.register()
 
 
 def unregister():
-    for module in reversed(_modules):
+    for module in reversed(_modules()):
         module.unregister()

@@ -1,0 +1,88 @@
+"""A posable SMPL body in the scene: a triangle mesh in the model's vertex order whose vertices
+NumPy LBS moves, and the position map of its current pose shown on it as a texture."""
+from __future__ import annotations
+
+import functools
+import os
+
+import bpy
+import numpy as np
+
+from ..core import smpl, uvmap
+from . import bake, images, scene
+
+MAP_IMAGE = "DenseBody position map"
+MAP_MATERIAL = "DenseBody position map"
+
+
+@functools.lru_cache(maxsize=4)
+def _cached(kind, path, stamp):
+    return smpl.load_model(path) if kind == "model" else uvmap.UVTemplate.load(path)
+
+
+def _load(kind, path):
+    """Load once per file version: sliders re-evaluate the body on every change."""
+    path = os.path.abspath(bpy.path.abspath(path))
+    if not os.path.isfile(path):
+        what = "SMPL model file" if kind == "model" else "UV template (.npz)"
+        raise FileNotFoundError(f"{path}: no such file (expected a {what})")
+    return _cached(kind, path, os.stat(path).st_mtime_ns)
+
+
+def load_model(path) -> smpl.SMPLModel:
+    return _load("model", path)
+
+
+def load_template(path) -> uvmap.UVTemplate:
+    return _load("template", path)
+
+
+def create_body(name, model: smpl.SMPLModel, template: uvmap.UVTemplate = None):
+    """A mesh object of the model's rest shape: the template's triangles and UVs (the model's
+    own triangles and no UVs without a template)."""
+    if template is not None and template.num_vertices != model.num_vertices:
+        raise ValueError(f"the UV template has {template.num_vertices} vertices, the model "
+                         f"{model.num_vertices}: they are not for the same body")
+    faces = model.faces if template is None else template.faces
+    uv = None if template is None else template.texcoords[template.vt_faces].reshape(-1, 2)
+    return scene.mesh_object(name, scene.to_blender(model.v_template), np.full(len(faces), 3),
+                             faces.ravel(), uv)
+
+
+def set_vertices(obj, vertices: np.ndarray) -> None:
+    """Move the mesh's vertices to ``vertices`` (V, 3), given in SMPL's frame."""
+    mesh = obj.data
+    if len(mesh.vertices) != len(vertices):
+        raise ValueError(f"{obj.name} has {len(mesh.vertices)} vertices, not {len(vertices)}")
+    mesh.vertices.foreach_set("co", scene.to_blender(vertices).astype(np.float32).ravel())
+    mesh.update()
+
+
+def vertices_of(obj) -> np.ndarray:
+    """(V, 3) float64 vertex positions of the mesh in SMPL's frame."""
+    co = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64) @ scene.SMPL_TO_BLENDER
+
+
+def show_position_map(obj, template: uvmap.UVTemplate, size: int):
+    """Compute the position map of the mesh as it is now (per-mesh box encoding, [0, 1]), put
+    it in the image ``MAP_IMAGE`` and show it on the mesh through its UVs.
+
+    Returns ``(image, encoded maps)``; the maps keep what decodes them to metres.
+    """
+    encoded = template.position_map(vertices_of(obj), size, encoding="bbox")
+    image = images.image_from_array(MAP_IMAGE, encoded.maps[0],
+                                    image=bpy.data.images.get(MAP_IMAGE))
+    mat = bpy.data.materials.get(MAP_MATERIAL)
+    if mat is None:
+        mat, tex, connect = bake.emission_material(MAP_MATERIAL, "ShaderNodeTexImage")
+        tex.interpolation = "Closest"  # show the pixels as they are
+        connect("Color")
+    tex = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeTexImage")
+    tex.image = image
+    mat.node_tree.nodes.active = tex  # what Solid shading's Texture colour shows
+    if mat.name not in obj.data.materials:
+        obj.data.materials.clear()
+        obj.data.materials.append(mat)
+    return image, encoded

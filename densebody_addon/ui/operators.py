@@ -1,0 +1,147 @@
+"""Operators: add a body, pose it, show its UV position map on it."""
+from __future__ import annotations
+
+import pickle
+
+import bpy
+import numpy as np
+from bpy.props import FloatProperty, IntProperty
+
+from ..blender import body
+from .properties import evaluate
+
+# what a bad or unsafe file or a missing lookup size raises: reported, nothing half-made
+USER_ERRORS = (OSError, ValueError, KeyError, pickle.UnpicklingError)
+
+
+def _message(err):
+    return err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+
+
+def active_body(context):
+    obj = context.active_object
+    return obj if obj is not None and obj.type == "MESH" and obj.densebody.is_body else None
+
+
+class DENSEBODY_OT_add_body(bpy.types.Operator):
+    """Add an SMPL body (rest pose) from the scene's model file and UV template"""
+    bl_idname = "densebody.add_body"
+    bl_label = "Add Body"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "OBJECT"
+
+    def execute(self, context):
+        settings = context.scene.densebody
+        if not settings.model_path:
+            self.report({"ERROR"}, "Choose an SMPL model file first")
+            return {"CANCELLED"}
+        try:
+            model = body.load_model(settings.model_path)
+            template = body.load_template(settings.template_path) \
+                if settings.template_path else None
+            obj = body.create_body("SMPL body", model, template)
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        props = obj.densebody
+        props.template_path = settings.template_path
+        props.model_path = settings.model_path
+        props.is_body = True
+        for other in context.selected_objects:
+            other.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        return {"FINISHED"}
+
+
+class DENSEBODY_OT_random_pose(bpy.types.Operator):
+    """Give the active body a random pose (normal axis-angles; the root keeps its turn)"""
+    bl_idname = "densebody.random_pose"
+    bl_label = "Random Pose"
+    bl_options = {"REGISTER", "UNDO"}
+
+    scale: FloatProperty(name="Scale", default=0.3, min=0.0, max=2.0,
+                         description="Standard deviation of each axis-angle component (radians)")
+    seed: IntProperty(name="Seed", default=0, min=0)
+
+    @classmethod
+    def poll(cls, context):
+        return active_body(context) is not None
+
+    def execute(self, context):
+        props = active_body(context).densebody
+        pose = np.random.default_rng(self.seed).normal(size=(len(props.pose), 3)) * self.scale
+        pose[0] = props.pose[0]
+        try:
+            props.pose = pose.tolist()
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class DENSEBODY_OT_reset_body(bpy.types.Operator):
+    """Rest pose and mean shape"""
+    bl_idname = "densebody.reset_body"
+    bl_label = "Reset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return active_body(context) is not None
+
+    def execute(self, context):
+        props = active_body(context).densebody
+        props.is_body = False                 # one evaluation, after both are zero
+        props.betas = [0.0] * len(props.betas)
+        props.pose = [[0.0] * 3] * len(props.pose)
+        props.is_body = True
+        try:
+            evaluate(props)
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class DENSEBODY_OT_show_position_map(bpy.types.Operator):
+    """Compute the UV position map of the active body as posed and show it on the mesh"""
+    bl_idname = "densebody.show_position_map"
+    bl_label = "Show Position Map"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        obj = active_body(context)
+        return obj is not None and bool(obj.densebody.template_path)
+
+    def execute(self, context):
+        obj = active_body(context)
+        size = context.scene.densebody.map_size
+        try:
+            template = body.load_template(obj.densebody.template_path)
+            _, encoded = body.show_position_map(obj, template, size)
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        lo, hi = encoded.offset[0], encoded.offset[0] + encoded.scale[0]
+        self.report({"INFO"}, f"{size}x{size} map in '{body.MAP_IMAGE}'; box "
+                              f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m")
+        return {"FINISHED"}
+
+
+CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_random_pose, DENSEBODY_OT_reset_body,
+           DENSEBODY_OT_show_position_map)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

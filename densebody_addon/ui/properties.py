@@ -1,0 +1,86 @@
+"""What the add-on stores: scene-wide file choices, and per body its shape and pose.
+
+A body is an ordinary mesh object whose ``densebody`` settings name its model file; changing
+its shape or pose re-evaluates the mesh with the NumPy LBS of ``core``.
+"""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from bpy.props import (BoolProperty, EnumProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from ..blender import body
+from ..core.smpl import JOINT_NAMES
+
+NUM_BETAS = 10
+
+
+def evaluate(settings) -> np.ndarray:
+    """The body's vertices (V, 3) for its current shape and pose; moves its mesh there."""
+    model = body.load_model(settings.model_path)
+    pose = np.array([list(row) for row in settings.pose], np.float64)
+    betas = np.array(settings.betas, np.float64)[:model.num_betas]
+    verts = model.forward(pose[None], betas[None], dtype=np.float64).vertices[0]
+    body.set_vertices(settings.id_data, verts)
+    return verts
+
+
+def _on_change(settings, _context):
+    if settings.is_body:
+        evaluate(settings)
+
+
+def _get_joint_rotation(settings):
+    return settings.pose[JOINT_NAMES.index(settings.joint)]
+
+
+def _set_joint_rotation(settings, value):
+    pose = [list(row) for row in settings.pose]
+    pose[JOINT_NAMES.index(settings.joint)] = list(value)
+    settings.pose = pose          # one assignment: one re-evaluation
+
+
+class DenseBodySceneSettings(bpy.types.PropertyGroup):
+    model_path: StringProperty(
+        name="Model", subtype="FILE_PATH",
+        description="SMPL model file: basicModel / HMR .pkl, smplx-style or our own .npz")
+    template_path: StringProperty(
+        name="UV template", subtype="FILE_PATH",
+        description="UV template .npz from blender_scripts/uv_template.py (with lookup sizes)")
+    map_size: IntProperty(name="Map size", default=256, min=8, max=4096,
+                          description="Side of the UV position map, in pixels (a size the "
+                                      "template has a lookup for)")
+
+
+class DenseBodyBodySettings(bpy.types.PropertyGroup):
+    is_body: BoolProperty(default=False, options={"HIDDEN"})
+    model_path: StringProperty(name="Model", subtype="FILE_PATH", update=_on_change)
+    template_path: StringProperty(name="UV template", subtype="FILE_PATH")
+    betas: FloatVectorProperty(name="Shape", size=NUM_BETAS, min=-5.0, max=5.0,
+                               soft_min=-3.0, soft_max=3.0, update=_on_change,
+                               description="Shape coefficients (betas)")
+    pose: FloatVectorProperty(name="Pose", size=(len(JOINT_NAMES), 3), update=_on_change,
+                              description="Axis-angle rotation of each joint (radians)")
+    joint: EnumProperty(name="Joint", items=[(n, n, "") for n in JOINT_NAMES])
+    joint_rotation: FloatVectorProperty(
+        name="Rotation", size=3, subtype="XYZ", get=_get_joint_rotation,
+        set=_set_joint_rotation, soft_min=-3.1416, soft_max=3.1416,
+        description="Axis-angle rotation of the chosen joint (radians)")
+
+
+CLASSES = (DenseBodySceneSettings, DenseBodyBodySettings)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.densebody = PointerProperty(type=DenseBodySceneSettings)
+    bpy.types.Object.densebody = PointerProperty(type=DenseBodyBodySettings)
+
+
+def unregister():
+    del bpy.types.Object.densebody
+    del bpy.types.Scene.densebody
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,171 @@
+"""The add-on as a user drives it: register, add a body, shape and pose it, show its map."""
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+import bpy
+import densebody_addon
+from densebody_addon.blender import body, images
+from densebody_addon.core import posmap, uvmap
+
+from .conftest import BLENDER, ROOT
+
+SIZE = 64
+
+
+@pytest.fixture
+def addon():
+    densebody_addon.register()
+    yield
+    densebody_addon.unregister()
+
+
+@pytest.fixture(scope="module")
+def files(small_body, tmp_path_factory):
+    d = tmp_path_factory.mktemp("addon")
+    model = d / "model.npz"
+    small_body.model().save_npz(model)
+    t = uvmap.UVTemplate(small_body.texcoords, small_body.faces_vt, small_body.faces,
+                         small_body.vt_to_v, len(small_body.v_template),
+                         rest_vertices=small_body.v_template)
+    t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, SIZE, 2))
+    template = d / "template.npz"
+    t.save(template)
+    return model, template, t
+
+
+def _add_body(model, template=None):
+    settings = bpy.context.scene.densebody
+    settings.model_path = str(model)
+    settings.template_path = str(template or "")
+    assert bpy.ops.densebody.add_body() == {"FINISHED"}
+    return bpy.context.active_object
+
+
+def test_shape_and_pose_sliders_move_the_mesh_like_the_model(addon, files, small_body):
+    model = small_body.model()
+    obj = _add_body(files[0], files[1])
+    props = obj.densebody
+    assert props.is_body and len(obj.data.polygons) == len(small_body.faces)
+    np.testing.assert_allclose(body.vertices_of(obj), small_body.v_template, atol=1e-6)
+    uv = np.empty(len(obj.data.loops) * 2, np.float32)
+    obj.data.uv_layers.active.data.foreach_get("uv", uv)
+    np.testing.assert_allclose(uv.reshape(-1, 3, 2),
+                               small_body.texcoords[small_body.faces_vt], atol=1e-7)
+
+    props.betas[1] = 1.5
+    betas = np.zeros(10)
+    betas[1] = 1.5
+    expect = model.forward(np.zeros(72), betas, dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), expect, atol=1e-6)
+
+    props.joint = "L_Knee"
+    props.joint_rotation = (0.8, 0.0, 0.1)
+    pose = np.zeros((24, 3))
+    pose[4] = (0.8, 0.0, 0.1)
+    np.testing.assert_allclose(np.array([list(r) for r in props.pose]), pose, atol=1e-7)
+    expect = model.forward(pose[None], betas[None], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), expect, atol=1e-6)
+    assert np.abs(expect - small_body.v_template).max() > 0.05   # the knee really moved
+
+    assert bpy.ops.densebody.random_pose(seed=3, scale=0.4) == {"FINISHED"}
+    pose = np.array([list(r) for r in props.pose])
+    assert np.abs(pose[1:]).max() > 0.1 and np.all(pose[0] == 0)
+    expect = model.forward(pose[None], betas[None], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), expect, atol=1e-6)
+
+    assert bpy.ops.densebody.reset_body() == {"FINISHED"}
+    np.testing.assert_allclose(body.vertices_of(obj), small_body.v_template, atol=1e-6)
+
+
+def test_position_map_shown_on_the_mesh_is_the_numpy_map(addon, files):
+    obj = _add_body(files[0], files[1])
+    assert bpy.ops.densebody.random_pose(seed=1) == {"FINISHED"}
+    bpy.context.scene.densebody.map_size = SIZE
+    assert bpy.ops.densebody.show_position_map() == {"FINISHED"}
+    image = bpy.data.images[body.MAP_IMAGE]
+    assert tuple(image.size) == (SIZE, SIZE)
+    expect = files[2].position_map(body.vertices_of(obj), SIZE, encoding="bbox")
+    np.testing.assert_allclose(images.image_to_array(image), expect.maps[0], atol=1e-6)
+    assert obj.data.materials[0].name == body.MAP_MATERIAL
+    tex = [n for n in obj.data.materials[0].node_tree.nodes if n.bl_idname == "ShaderNodeTexImage"]
+    assert tex[0].image == image
+
+
+def test_bad_choices_are_reported_and_leave_nothing(addon, files, tmp_path):
+    settings = bpy.context.scene.densebody
+    before = len(bpy.data.objects)
+    settings.model_path = str(tmp_path / "missing.pkl")
+    with pytest.raises(RuntimeError, match="missing.pkl: no such file"):
+        bpy.ops.densebody.add_body()
+    garbage = tmp_path / "garbage.pkl"
+    garbage.write_bytes(b"\x80\x02cos\nsystem\nq\x00X\x02\x00\x00\x00idq\x01\x85q\x02Rq\x03.")
+    settings.model_path = str(garbage)
+    with pytest.raises(RuntimeError, match="garbage.pkl"):
+        bpy.ops.densebody.add_body()
+    assert len(bpy.data.objects) == before
+    obj = _add_body(files[0], files[1])
+    bpy.context.scene.densebody.map_size = 128                  # the template has 64 only
+    with pytest.raises(RuntimeError, match="--size 128"):
+        bpy.ops.densebody.show_position_map()
+    assert body.MAP_IMAGE not in bpy.data.images and not obj.data.materials
+
+
+def test_body_without_template_has_the_model_triangles_and_no_map(addon, files, small_body):
+    obj = _add_body(files[0])
+    assert not obj.data.uv_layers
+    faces = np.empty(len(obj.data.polygons) * 3, np.int32)
+    obj.data.polygons.foreach_get("vertices", faces)
+    np.testing.assert_array_equal(faces.reshape(-1, 3), small_body.faces)
+    assert not bpy.ops.densebody.show_position_map.poll()
+
+
+def test_unregister_removes_everything(files):
+    densebody_addon.register()
+    assert hasattr(bpy.types.Object, "densebody") and hasattr(bpy.ops.densebody, "add_body")
+    densebody_addon.unregister()
+    assert not hasattr(bpy.types.Object, "densebody")
+    assert not hasattr(bpy.types.Scene, "densebody")
+    assert "VIEW3D_PT_densebody_body" not in dir(bpy.types)
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None, reason="Debian's blender is not installed")
+def test_legacy_addon_works_in_debian_blender(files, tmp_path):
+    out = tmp_path / "addon.json"
+    script = os.path.join(ROOT, "tests", "blender", "addon_check_script.py")
+    proc = subprocess.run([BLENDER, "-b", "--factory-startup", "-noaudio", "-P", script, "--",
+                           str(files[0]), str(files[1]), str(SIZE), str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and out.exists(), proc.stdout[-3000:] + proc.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["enabled"] and res["blender"][:2] == [3, 4], res
+    assert res["add"] == res["pose"] == res["map"] == ["FINISHED"]
+    assert res["vertex_error"] < 1e-6 and res["map_error"] < 1e-6, res
+    assert res["unregistered"]
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None or shutil.which("xvfb-run") is None,
+                    reason="needs Debian's blender and xvfb-run")
+def test_panels_draw_in_the_window_of_debian_blender(files, tmp_path):
+    empty = tmp_path / "empty.blend"
+    subprocess.run([BLENDER, "-b", "--factory-startup", "--python-expr",
+                    f"import bpy; bpy.ops.wm.save_as_mainfile(filepath={str(empty)!r})"],
+                   capture_output=True, timeout=300, check=True)
+    shot = tmp_path / "gui.png"
+    script = os.path.join(ROOT, "tests", "blender", "gui_check_script.py")
+    proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1280x1280x24", BLENDER,
+                           "--factory-startup", str(empty), "-noaudio", "-P", script, "--",
+                           str(files[0]), str(files[1]), str(SIZE), str(shot)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for panel in ("body", "pose", "map"):
+        assert f"DRAWN VIEW3D_PT_densebody_{panel}" in proc.stdout, proc.stdout[-3000:]
+    assert "Traceback" not in proc.stdout + proc.stderr
+    picture = images.load_image(shot)
+    assert picture.shape[0] == picture.shape[1] == 1280 and picture.std() > 0.05
