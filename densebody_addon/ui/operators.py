@@ -57,91 +57,74 @@ class DENSEBODY_OT_add_body(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class DENSEBODY_OT_random_pose(bpy.types.Operator):
+class BodyOperator:
+    """An operator on the active body: ``run`` does the work; a bad file or a missing lookup
+    size is reported as an error."""
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return active_body(context) is not None
+
+    def execute(self, context):
+        try:
+            self.run(context, active_body(context))
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class DENSEBODY_OT_random_pose(BodyOperator, bpy.types.Operator):
     """Give the active body a random pose (normal axis-angles; the root keeps its turn)"""
     bl_idname = "densebody.random_pose"
     bl_label = "Random Pose"
-    bl_options = {"REGISTER", "UNDO"}
 
     scale: FloatProperty(name="Scale", default=0.3, min=0.0, max=2.0,
                          description="Standard deviation of each axis-angle component (radians)")
     seed: IntProperty(name="Seed", default=0, min=0)
 
-    @classmethod
-    def poll(cls, context):
-        return active_body(context) is not None
-
-    def execute(self, context):
-        props = active_body(context).densebody
+    def run(self, context, obj):
+        props = obj.densebody
         pose = np.random.default_rng(self.seed).normal(size=(len(props.pose), 3)) * self.scale
         pose[0] = props.pose[0]
-        try:
-            props.pose = pose.tolist()
-        except USER_ERRORS as err:
-            self.report({"ERROR"}, _message(err))
-            return {"CANCELLED"}
-        return {"FINISHED"}
+        props.pose = pose.tolist()
 
 
-class DENSEBODY_OT_reset_body(bpy.types.Operator):
+class DENSEBODY_OT_reset_body(BodyOperator, bpy.types.Operator):
     """Rest pose and mean shape"""
     bl_idname = "densebody.reset_body"
     bl_label = "Reset"
-    bl_options = {"REGISTER", "UNDO"}
 
-    @classmethod
-    def poll(cls, context):
-        return active_body(context) is not None
-
-    def execute(self, context):
-        props = active_body(context).densebody
+    def run(self, context, obj):
+        props = obj.densebody
         props.is_body = False                 # one evaluation, after both are zero
         props.betas = [0.0] * len(props.betas)
         props.pose = [[0.0] * 3] * len(props.pose)
         props.is_body = True
-        try:
-            evaluate(props)
-        except USER_ERRORS as err:
-            self.report({"ERROR"}, _message(err))
-            return {"CANCELLED"}
-        return {"FINISHED"}
+        evaluate(props)
 
 
-class DENSEBODY_OT_show_position_map(bpy.types.Operator):
+class DENSEBODY_OT_show_position_map(BodyOperator, bpy.types.Operator):
     """Compute the UV position map of the active body as posed and show it on the mesh"""
     bl_idname = "densebody.show_position_map"
     bl_label = "Show Position Map"
-    bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
     def poll(cls, context):
         obj = active_body(context)
         return obj is not None and bool(obj.densebody.template_path)
 
-    def execute(self, context):
-        obj = active_body(context)
+    def run(self, context, obj):
         size = context.scene.densebody.map_size
-        try:
-            template = body.load_template(obj.densebody.template_path)
-            _, encoded = body.show_position_map(obj, template, size)
-        except USER_ERRORS as err:
-            self.report({"ERROR"}, _message(err))
-            return {"CANCELLED"}
+        template = body.load_template(obj.densebody.template_path)
+        _, encoded = body.show_position_map(obj, template, size)
         lo, hi = encoded.offset[0], encoded.offset[0] + encoded.scale[0]
         self.report({"INFO"}, f"{size}x{size} map in '{body.MAP_IMAGE}'; box "
                               f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m")
-        return {"FINISHED"}
 
 
 CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_random_pose, DENSEBODY_OT_reset_body,
            DENSEBODY_OT_show_position_map)
 
-
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -12,6 +12,14 @@ class DenseBodyPanel:
     bl_category = "DenseBody"
 
 
+class BodyPanel(DenseBodyPanel):
+    """Shown while the active object is a body."""
+
+    @classmethod
+    def poll(cls, context):
+        return active_body(context) is not None
+
+
 class VIEW3D_PT_densebody_body(DenseBodyPanel, bpy.types.Panel):
     bl_label = "Body"
 
@@ -23,12 +31,8 @@ class VIEW3D_PT_densebody_body(DenseBodyPanel, bpy.types.Panel):
         layout.operator("densebody.add_body", icon="OUTLINER_OB_ARMATURE")
 
 
-class VIEW3D_PT_densebody_pose(DenseBodyPanel, bpy.types.Panel):
+class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):
     bl_label = "Shape and Pose"
-
-    @classmethod
-    def poll(cls, context):
-        return active_body(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -46,12 +50,8 @@ class VIEW3D_PT_densebody_pose(DenseBodyPanel, bpy.types.Panel):
         row.operator("densebody.reset_body", icon="LOOP_BACK")
 
 
-class VIEW3D_PT_densebody_map(DenseBodyPanel, bpy.types.Panel):
+class VIEW3D_PT_densebody_map(BodyPanel, bpy.types.Panel):
     bl_label = "UV Position Map"
-
-    @classmethod
-    def poll(cls, context):
-        return active_body(context) is not None
 
     def draw(self, context):
         layout = self.layout
@@ -67,11 +67,4 @@ class VIEW3D_PT_densebody_map(DenseBodyPanel, bpy.types.Panel):
 CLASSES = (VIEW3D_PT_densebody_body, VIEW3D_PT_densebody_pose, VIEW3D_PT_densebody_map)
 
 
-def register():
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)
