@@ -40,13 +40,20 @@ def load_template(path) -> uvmap.UVTemplate:
 def create_body(name, model: smpl.SMPLModel, template: uvmap.UVTemplate = None):
     """A mesh object of the model's rest shape: the template's triangles and UVs (the model's
     own triangles and no UVs without a template)."""
-    if template is not None and template.num_vertices != model.num_vertices:
+    if template is None:
+        return scene.mesh_object(name, scene.to_blender(model.v_template),
+                                 np.full(len(model.faces), 3), model.faces.ravel())
+    if template.num_vertices != model.num_vertices:
         raise ValueError(f"the UV template has {template.num_vertices} vertices, the model "
                          f"{model.num_vertices}: they are not for the same body")
-    faces = model.faces if template is None else template.faces
-    uv = None if template is None else template.texcoords[template.vt_faces].reshape(-1, 2)
-    return scene.mesh_object(name, scene.to_blender(model.v_template), np.full(len(faces), 3),
-                             faces.ravel(), uv)
+    return template_mesh(name, template, model.v_template)
+
+
+def template_mesh(name, template: uvmap.UVTemplate, vertices: np.ndarray):
+    """A mesh object with the template's triangles and UVs at ``vertices`` (V, 3), SMPL frame."""
+    uv = template.texcoords[template.vt_faces].reshape(-1, 2)
+    return scene.mesh_object(name, scene.to_blender(vertices), np.full(len(template.faces), 3),
+                             template.faces.ravel(), uv)
 
 
 def set_vertices(obj, vertices: np.ndarray) -> None:
@@ -74,6 +81,12 @@ def show_position_map(obj, template: uvmap.UVTemplate, size: int):
     encoded = template.position_map(vertices_of(obj), size, encoding="bbox")
     image = images.image_from_array(MAP_IMAGE, encoded.maps[0],
                                     image=bpy.data.images.get(MAP_IMAGE))
+    show_image(obj, image)
+    return image, encoded
+
+
+def show_image(obj, image) -> None:
+    """Show ``image`` on the mesh through its UVs (the material ``MAP_MATERIAL``)."""
     mat = bpy.data.materials.get(MAP_MATERIAL)
     if mat is None:
         mat, tex, connect = bake.emission_material(MAP_MATERIAL, "ShaderNodeTexImage")
@@ -85,4 +98,23 @@ def show_position_map(obj, template: uvmap.UVTemplate, size: int):
     if mat.name not in obj.data.materials:
         obj.data.materials.clear()
         obj.data.materials.append(mat)
-    return image, encoded
+
+
+def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq"):
+    """A mesh from a position map file (PNG / EXR / .npy): resampled to vertices through the
+    template, in metres when the file's ``.json`` decode parameters are beside it, in the map's
+    own units otherwise. Returns ``(object, had decode parameters)``."""
+    path = os.fspath(path)
+    rgb = images.load_image(path)
+    size = rgb.shape[0]
+    if rgb.shape[:2] != (size, size):
+        raise ValueError(f"{path}: the map is {rgb.shape[1]}x{rgb.shape[0]}; expected a square")
+    mask = template.lookup(size).mask
+    decoded = os.path.isfile(path + ".json")
+    maps = images.load_position_map(path, mask) if decoded else rgb[None]
+    vertices = template.resample(maps, size, method)[0]
+    obj = template_mesh(os.path.splitext(os.path.basename(path))[0], template, vertices)
+    image = bpy.data.images.load(path, check_existing=False)
+    image.colorspace_settings.name = "Non-Color"
+    show_image(obj, image)
+    return obj, decoded

@@ -5,7 +5,7 @@ import pickle
 
 import bpy
 import numpy as np
-from bpy.props import FloatProperty, IntProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..blender import body
 from .properties import evaluate
@@ -50,6 +50,46 @@ class DENSEBODY_OT_add_body(bpy.types.Operator):
         props.template_path = settings.template_path
         props.model_path = settings.model_path
         props.is_body = True
+        for other in context.selected_objects:
+            other.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        return {"FINISHED"}
+
+
+class DENSEBODY_OT_mesh_from_map(bpy.types.Operator):
+    """Turn a UV position map file (PNG, EXR or .npy, with its .json decode parameters when it
+    has them) back into a mesh through the scene's UV template"""
+    bl_idname = "densebody.mesh_from_map"
+    bl_label = "Mesh from Map"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.png;*.exr;*.npy", options={"HIDDEN"})
+    method: EnumProperty(name="Resample", default="lsq", items=[
+        ("lsq", "Least squares", "Exact where the pixels determine a vertex"),
+        ("bilinear", "Bilinear", "Sample at each UV vertex (DecoMR)"),
+        ("densebody", "DenseBody", "The seed note's neighbouring pixels")])
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "OBJECT" and bool(context.scene.densebody.template_path)
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        try:
+            template = body.load_template(context.scene.densebody.template_path)
+            obj, decoded = body.mesh_from_map(bpy.path.abspath(self.filepath), template,
+                                              self.method)
+        except USER_ERRORS as err:
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        if not decoded:
+            self.report({"WARNING"}, f"{self.filepath}: no .json decode parameters beside it; "
+                                     "the mesh is in the map's own units")
         for other in context.selected_objects:
             other.select_set(False)
         obj.select_set(True)
@@ -124,7 +164,7 @@ class DENSEBODY_OT_show_position_map(BodyOperator, bpy.types.Operator):
                               f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m")
 
 
-CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_random_pose, DENSEBODY_OT_reset_body,
-           DENSEBODY_OT_show_position_map)
+CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
+           DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map)
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

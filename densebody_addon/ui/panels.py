@@ -29,6 +29,7 @@ class VIEW3D_PT_densebody_body(DenseBodyPanel, bpy.types.Panel):
         layout.prop(settings, "model_path")
         layout.prop(settings, "template_path")
         layout.operator("densebody.add_body", icon="OUTLINER_OB_ARMATURE")
+        layout.operator("densebody.mesh_from_map", icon="IMAGE_DATA")
 
 
 class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):

@@ -169,3 +169,32 @@ def test_panels_draw_in_the_window_of_debian_blender(files, tmp_path):
     assert "Traceback" not in proc.stdout + proc.stderr
     picture = images.load_image(shot)
     assert picture.shape[0] == picture.shape[1] == 1280 and picture.std() > 0.05
+
+
+def test_mesh_from_a_map_file_comes_back_in_metres(addon, files, small_body, small_model,
+                                                   tmp_path):
+    """A 16-bit PNG with its decode parameters, as a training pipeline writes it, becomes a mesh
+    at the posed body's place; without them, in the map's [0, 1] units."""
+    t = files[2]
+    verts = small_model.forward(np.random.default_rng(7).normal(size=72) * 0.3,
+                                dtype=np.float64).vertices[0]
+    encoded = t.position_map(verts, SIZE, encoding="bbox")
+    png = tmp_path / "frame.png"
+    images.save_position_map(png, encoded, bits=16)
+    bpy.context.scene.densebody.template_path = str(files[1])
+    assert bpy.ops.densebody.mesh_from_map(filepath=str(png)) == {"FINISHED"}
+    obj = bpy.context.active_object
+    got = body.vertices_of(obj)
+    expect = t.resample(images.load_position_map(png, t.mask(SIZE)), SIZE)[0]
+    np.testing.assert_allclose(got, expect, atol=2e-6)
+    err = np.linalg.norm(got - verts, axis=1)
+    assert np.median(err) < 1e-3 and not obj.densebody.is_body
+    assert obj.data.materials[0].node_tree.nodes.active.image.filepath.endswith("frame.png")
+
+    os.remove(str(png) + ".json")
+    assert bpy.ops.densebody.mesh_from_map(filepath=str(png)) == {"FINISHED"}
+    unit = body.vertices_of(bpy.context.active_object)
+    normalised = (verts - encoded.offset[0]) / encoded.scale[0]
+    assert np.median(np.linalg.norm(unit - normalised, axis=1)) < 1e-2
+    with pytest.raises(RuntimeError, match="no such file"):
+        bpy.ops.densebody.mesh_from_map(filepath=str(tmp_path / "none.png"))
