@@ -272,10 +272,11 @@ def maps_speed_section(body):
     rows.append(f"| resample lsq (default), one map | {t_one * 1e3:.1f} ms ({1 / t_one:,.0f} maps/s) "
                 f"| | |")
     enc8 = t.position_map(frames, 256, encoding="bbox").quantized(8)
-    t.resample(enc8.decode()[:1], 256, lam=0.1)
+    t.resample(enc8, 256)  # factorises for the lam their noise asks for
     t_png8 = median_time(lambda: t.resample(enc8, 256), min_reps=3) / 64
-    rows.append(f"| resample lsq of 8-bit maps (default lam 0.1: every vertex smoothed and "
-                f"refined), batch 64 | {1 / t_png8:,.0f} maps/s | | |")
+    rows.append(f"| resample lsq of 8-bit maps (their noise asks for lam ~0.2: every vertex "
+                f"smoothed and refined; includes measuring it), batch 64 | {1 / t_png8:,.0f} "
+                f"maps/s | | |")
     t_bil = median_time(lambda: t.resample(maps, 256, "bilinear"), min_reps=3) / 64
     t_db = median_time(lambda: t.resample(maps, 256, "densebody"), min_reps=3) / 64
     rows.append(f"| resample bilinear / densebody, batch 64 | {1 / t_bil:,.0f} / "
@@ -300,31 +301,44 @@ def maps_speed_section(body):
 
 
 def accuracy_section(body):
+    from densebody_addon.core import resample as rs
     sizes = (128, 256, 512)
     t = _template_with_lookups(body, sizes)
     frames = _posed_frames(body, 4, seed=5)
     lines = ["## Resample accuracy (map -> vertices), millimetres", "",
              f"{len(frames)} posed and shaped frames of the real-size body. float: metric float32 "
              "maps; png16 / png8: bbox-encoded maps quantised exactly as the PNG files are "
-             "(the file round trip is tested to reproduce it). `lsq` uses its defaults (1 "
-             "refinement round; lam 1e-6, 0.1 for 8-bit). 'determined': vertices the pixels "
-             "determine (the lsq solution does not move with the regulariser); "
-             "'no own pixel': vertices no covered pixel touches.", "",
-             "| size | encoding | method | mean | median | max | mean, determined | "
-             "mean, no own pixel |", "|---:|---|---|---:|---:|---:|---:|---:|"]
+             "(the file round trip is tested to reproduce it); noise N mm: float maps plus "
+             "Gaussian noise of N mm on each component, as a network's prediction might be. "
+             "`lsq` uses its defaults: 1 refinement round, lam chosen per map from the map's "
+             "measured noise (column lam; 1e-6 is the exact lam); `lsq, lam 1e-6` forces the "
+             "exact lam, for comparison. 'determined': vertices the pixels determine (the "
+             "lsq solution does not move with the regulariser); 'no own pixel': vertices no "
+             "covered pixel touches.", "",
+             "| size | maps | method | lam | mean | median | max | mean, determined | "
+             "mean, no own pixel |", "|---:|---|---|---:|---:|---:|---:|---:|---:|"]
     shares = []
     for size in sizes:
         enc = t.position_map(frames, size, encoding="bbox")
-        variants = {"float": t.position_map(frames.astype(np.float32), size),
-                    "png16": enc.quantized(16), "png8": enc.quantized(8)}
+        exact = np.ascontiguousarray(t.position_map(frames.astype(np.float32), size))
+        noise = np.random.default_rng(size).normal(size=exact.shape).astype(np.float32)
+        variants = {"float": exact, "png16": enc.quantized(16), "png8": enc.quantized(8),
+                    "noise 2 mm": exact + 0.002 * noise, "noise 5 mm": exact + 0.005 * noise}
         own = t.vertices_with_pixels(size)
-        t.resample(variants["float"][:1], size)
-        determined = t._resamplers[(size, 1e-6)].determined
+        solver = t._least_squares(size, rs.EXACT_LAM)
+        determined = solver.determined
         shares.append((size, 1 - own.mean(), 1 - determined.mean()))
         for name, maps in variants.items():
-            for method in ("lsq", "bilinear", "densebody"):
-                err = np.linalg.norm(t.resample(maps, size, method) - frames, axis=2) * 1000
-                lines.append(f"| {size} | {name} | {method} | {err.mean():.3f} | "
+            decoded = maps.decode() if hasattr(maps, "decode") else maps
+            lam = rs.lam_for_noise(solver(decoded, 0, misfit=True)[1], solver)
+            runs = [("lsq", {}, f"{np.median(lam):.2g}")]
+            if name.startswith("noise"):
+                runs.append(("lsq, lam 1e-6", {"lam": rs.EXACT_LAM}, "1e-06"))
+            runs += [("bilinear", {"method": "bilinear"}, ""),
+                     ("densebody", {"method": "densebody"}, "")]
+            for label, kwargs, lam_text in runs:
+                err = np.linalg.norm(t.resample(maps, size, **kwargs) - frames, axis=2) * 1000
+                lines.append(f"| {size} | {name} | {label} | {lam_text} | {err.mean():.3f} | "
                              f"{np.median(err):.3f} | {err.max():.1f} | "
                              f"{err[:, determined].mean():.4f} | {err[:, ~own].mean():.2f} |")
     lines += ["", "| size | vertices with no pixel of their own | vertices the data leave "

@@ -20,6 +20,12 @@ __all__ = ["LeastSquaresResampler", "resample_bilinear", "resample_densebody", "
 
 METHODS = ("lsq", "bilinear", "densebody")
 
+EXACT_LAM = 1e-6   # relative lam for exact maps: only decides what the pixels leave free
+# lam for noisy maps: absolute lam' = NOISE_GAIN * (sigma / tau) ** 1.5, sigma the maps' noise
+# (per component), tau the rms umbrella Laplacian of the body; fitted to the best lam of a grid
+# (quarter decades) over Gaussian noise of 0.5-20 mm at 128, 256 and 512 on the synthetic body
+NOISE_GAIN = 4.2
+
 
 def _per_vertex_mean(values_vt: np.ndarray, vt_to_v: np.ndarray, num_vertices: int):
     """(N, T, C) UV-vertex values -> (N, V, C) means over each vertex's UV vertices."""
@@ -59,6 +65,20 @@ def resample_densebody(maps: np.ndarray, mask: np.ndarray, texcoords: np.ndarray
             total += maps[:, r, c].astype(np.float64) * ok[None, :, None]
             count += ok
     return _per_vertex_mean(total / np.maximum(count, 1)[None, :, None], vt_to_v, num_vertices)
+
+
+def _rms(vectors):
+    return float(np.sqrt(np.mean(np.sum(vectors * vectors, axis=-1))))
+
+
+def lam_for_noise(noise, resampler) -> np.ndarray:
+    """The relative lam (N,) for maps of per-component noise ``noise`` (N,) (in the maps'
+    units), for the size and mesh of ``resampler``: ``EXACT_LAM`` when the noise is negligible,
+    else on a grid of quarter decades up to 100 (a few factorisations serve all maps)."""
+    lam = NOISE_GAIN * (np.asarray(noise) / resampler.laplacian_scale) ** 1.5
+    lam /= resampler.data_scale
+    grid = 10.0 ** (np.round(4 * np.log10(np.maximum(lam, 1e-30))) / 4)
+    return np.where(lam < 3 * EXACT_LAM, EXACT_LAM, np.minimum(grid, 100.0))
 
 
 def umbrella_laplacian(faces: np.ndarray, num_vertices: int):
@@ -144,9 +164,10 @@ def closest_rotation(m, iterations: int = 6):
 class LeastSquaresResampler:
     """Least squares over the pixels, ``(R^T R + lam' L^T L) X = R^T M``, for one lookup.
 
-    ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``; it only decides the vertices the
-    pixels leave undetermined (``self.determined`` tells which are determined; ``self.unseen``
-    marks parts no pixel sees, pinned at the origin). With ``rest_vertices`` (V, 3) (any
+    ``lam`` is relative: ``lam' = lam * mean(diag(R^T R))``. A tiny one (``EXACT_LAM``) only
+    decides the vertices the pixels leave undetermined (``self.determined`` tells which are
+    determined; ``self.unseen`` marks parts no pixel sees, pinned at the origin); a larger one
+    also smooths noise away (:func:`lam_for_noise`). With ``rest_vertices`` (V, 3) (any
     units), each refinement round then moves the undetermined vertices U (all of them when lam
     is large, as for 8-bit maps) by ``A_UU dX = lam' L_U^T (delta - L X)``: a step that takes
     the Laplacian of the estimate towards ``delta``, the rest mesh's Laplacian coordinates
@@ -189,11 +210,13 @@ class LeastSquaresResampler:
         probe = np.random.default_rng(0).normal(size=(num_vertices, 3))
         moved = spd_solver(normal + probe_lam * reg + pin)(probe_lam * (reg @ probe))
         self.determined = np.linalg.norm(moved, axis=1) < 1e-4 * np.sqrt(3)
-        # With a tiny lam the regulariser only decides what the pixels leave free; rows of L
+        # With a small lam the regulariser only decides what the pixels leave free; rows of L
         # that touch no undetermined vertex add a constant to the energy on those freedoms, so
         # dropping them leaves the minimiser as it is (up to O(lam)) and the factor a quarter
-        # sparser. With a large lam (8-bit maps) it smooths every vertex: all rows stay.
-        self.smooths_all = self.lam > 1e-5 * self.data_scale
+        # sparser. From 1e-3 on (noisy maps: 8-bit, predictions) it smooths every vertex: all
+        # rows stay, and every vertex is refined. (16-bit maps measure about 3e-5 and lose
+        # nothing on the sparse path.)
+        self.smooths_all = self.lam > 1e-3 * self.data_scale
         if not self.smooths_all:
             free = (~self.determined).astype(np.float64)
             near = self.lap[np.flatnonzero(abs(self.lap) @ free > 0)]
@@ -202,8 +225,12 @@ class LeastSquaresResampler:
         self._system = system.tocsr()
         self.solve_system = spd_solver(system)
         self.rest = None
+        # the scale of the body's local shape, for lam_for_noise (from the first maps' fit
+        # when there is no rest mesh)
+        self.laplacian_scale = None
         if rest_vertices is not None:
             self._prepare_rest(np.asarray(rest_vertices, np.float64), sp)
+            self.laplacian_scale = _rms(self.lap @ self.rest)
 
     def _prepare_rest(self, rest, sp):
         nv, faces = self.num_vertices, self.faces
@@ -301,45 +328,71 @@ class LeastSquaresResampler:
         out = np.stack([np.sum(per_vertex[i] * delta0, axis=0) for i in range(3)], axis=2)
         return out, np.repeat(good, self.cluster_counts, axis=0)
 
+    def _pixel_values(self, maps):
+        """(values, rows): ``values[rows]`` is (P, N*C), the maps' values at the lookup's
+        pixels, without a copy when the maps are ``position_map``'s pixel-major view."""
+        n, s, _, ch = maps.shape
+        pixel_major = maps.transpose(1, 2, 0, 3)
+        if pixel_major.flags.c_contiguous:
+            return pixel_major.reshape(s * s, n * ch), self.pixels
+        flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
+        return flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch), slice(None)
+
+    def _in_chunks(self, work, columns, step):
+        """work(column slice) for slices of ``step`` columns, on up to ``threads`` threads:
+        NumPy's gathers and casts and scipy's sparse products release the GIL (1.8x on 2
+        cores here)."""
+        chunks = [slice(c, c + step) for c in range(0, columns, step)]
+        if self.threads > 1 and len(chunks) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+            # a pool per call: nothing to go stale in a forked data-loader worker
+            with ThreadPoolExecutor(min(self.threads, len(chunks))) as pool:
+                list(pool.map(work, chunks))
+        else:
+            for cols in chunks:
+                work(cols)
+
     def _right_hand_sides(self, maps):
         """R^T M: maps (N, S, S, C) -> (V, N*C) float64, Fortran order (what the solvers take).
 
         In chunks of 8 maps, so that the pixel rows, their float64 copy and the product stay in
-        the cache (a third faster than one pass over the batch here), on up to ``threads``
-        threads: the gather, the cast and scipy's sparse product all release the GIL (1.8x
-        on 2 cores here).
+        the cache (a third faster than one pass over the batch here).
         """
-        n, s, _, ch = maps.shape
-        pixel_major = maps.transpose(1, 2, 0, 3)         # what position_map returns is a view
-        if pixel_major.flags.c_contiguous:               # of this, so rows come out directly
-            flat = pixel_major.reshape(s * s, n * ch)
-            rows = self.pixels
-        else:
-            flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
-            flat = flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch)
-            rows = slice(None)
-        out = np.empty((self.num_vertices, n * ch), order="F")
-        step = 8 * ch
+        flat, rows = self._pixel_values(maps)
+        out = np.empty((self.num_vertices, flat.shape[1]), order="F")
 
-        def chunk(c):
-            out[:, c:c + step] = self.rows_t @ flat[rows, c:c + step].astype(np.float64)
+        def chunk(cols):
+            out[:, cols] = self.rows_t @ flat[rows, cols].astype(np.float64)
 
-        starts = range(0, n * ch, step)
-        if self.threads > 1 and len(starts) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-            # a pool per call: nothing to go stale in a forked data-loader worker
-            with ThreadPoolExecutor(min(self.threads, len(starts))) as pool:
-                list(pool.map(chunk, starts))
-        else:
-            for c in starts:
-                chunk(c)
+        self._in_chunks(chunk, flat.shape[1], 8 * maps.shape[3])
         return out
 
-    def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
-        """maps (N, S, S, C) -> (N, V, C) float64."""
+    def misfit(self, maps, x):
+        """Root-mean-square misfit (N,) of vertices x (V, N, C) to the maps (N, S, S, C) over the
+        pixels, corrected for the degrees of freedom the fit used: for the fit of this
+        resampler with a tiny lam, an estimate of the maps' noise (in the maps' units)."""
+        flat, rows = self._pixel_values(maps)
+        n, ch = maps.shape[0], maps.shape[3]
+        x2 = x.reshape(self.num_vertices, n * ch)
+        sq = np.empty(n * ch)
+
+        def chunk(cols):
+            r = self.rows @ x2[:, cols] - flat[rows, cols]
+            sq[cols] = np.einsum("pc,pc->c", r, r)
+
+        self._in_chunks(chunk, n * ch, 8 * ch)
+        if self.laplacian_scale is None:
+            self.laplacian_scale = _rms(self.lap @ x[:, 0])
+        dof = max(len(self.pixels) - int(self.determined.sum()), 1) * ch
+        return np.sqrt(sq.reshape(n, ch).sum(axis=1) / dof)
+
+    def __call__(self, maps: np.ndarray, iterations: int = 1, misfit: bool = False):
+        """maps (N, S, S, C) -> (N, V, C) float64; with ``misfit``, also :meth:`misfit` of the
+        solution before refinement."""
         n, s, _, ch = maps.shape
         x = np.ascontiguousarray(self.solve_system(self._right_hand_sides(maps)))
         x = x.reshape(self.num_vertices, n, ch)
+        noise = self.misfit(maps, x) if misfit else None
         if self.rest is not None and ch == 3 and len(self.refined):
             act, und = self.active, self.refined
             for _ in range(iterations):
@@ -348,4 +401,5 @@ class LeastSquaresResampler:
                 change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
                 rhs = self.lap_t_ua @ change.reshape(len(act), -1)
                 x[und] += self.solve_uu(self.lam * rhs).reshape(len(und), n, ch)
-        return x.transpose(1, 0, 2)
+        out = x.transpose(1, 0, 2)
+        return (out, noise) if misfit else out

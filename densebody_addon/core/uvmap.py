@@ -265,18 +265,17 @@ class UVTemplate:
         """Per-vertex positions (N, V, 3) (or (V, 3) for one map) from position maps.
 
         maps: metric maps (H, W, 3) / (N, H, W, 3) or :class:`posmap.EncodedMaps`.
-        ``lam`` (lsq): weight of the smoothness term; by default 1e-6 for float and 16-bit maps
-        and 0.1 for 8-bit ones (more smoothing against quantisation noise). ``iterations`` (lsq):
-        rounds that carry the rest shape's local detail into vertices without data (needs
-        ``rest_vertices`` in the template).
+        ``lam`` (lsq): weight of the smoothness term (relative, see
+        :class:`resample.LeastSquaresResampler`). By default it is chosen per map from the map's
+        noise, measured as the misfit of an exact fit: exact maps (float, 16-bit) keep 1e-6
+        and come back exact where the pixels determine a vertex; noisy ones (8-bit, or a
+        network's predictions) get the smoothing that measured best for that noise (see
+        :func:`resample.lam_for_noise`). ``iterations`` (lsq): rounds that carry the rest
+        shape's local detail into vertices without data (needs ``rest_vertices``).
         """
         from . import resample as rs
-        bits = None
         if isinstance(maps, EncodedMaps):
-            bits = maps.bits
             maps = maps.decode()
-        if lam is None:
-            lam = 0.1 if bits is not None and bits <= 8 else 1e-6
         m = np.asarray(maps)
         single = m.ndim == 3
         m = m[None] if single else m
@@ -284,11 +283,15 @@ class UVTemplate:
         if m.shape[1:3] != (size, size):
             raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
         if method == "lsq":
-            key = (size, lam)
-            if key not in self._resamplers:
-                self._resamplers[key] = rs.LeastSquaresResampler(
-                    self.lookup(size), self.faces, self.num_vertices, lam, self.rest_vertices)
-            out = self._resamplers[key](m, iterations)
+            if lam is not None:
+                out = self._least_squares(size, lam)(m, iterations)
+            else:
+                exact = self._least_squares(size, rs.EXACT_LAM)
+                out, noise = exact(m, iterations, misfit=True)
+                lams = rs.lam_for_noise(noise, exact)
+                for value in np.unique(lams[lams != rs.EXACT_LAM]):
+                    pick = np.flatnonzero(lams == value)
+                    out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
         elif method == "bilinear":
             out = rs.resample_bilinear(m, self.texcoords, self.vt_to_v, self.num_vertices)
         elif method == "densebody":
@@ -297,6 +300,15 @@ class UVTemplate:
         else:
             raise ValueError(f"unknown method {method!r} (one of {rs.METHODS})")
         return out[0] if single else out
+
+    def _least_squares(self, size, lam):
+        """The lsq resampler of ``size`` and ``lam``, factorised on first use."""
+        from . import resample as rs
+        key = (size, lam)
+        if key not in self._resamplers:
+            self._resamplers[key] = rs.LeastSquaresResampler(
+                self.lookup(size), self.faces, self.num_vertices, lam, self.rest_vertices)
+        return self._resamplers[key]
 
     def vertices_with_pixels(self, size: int) -> np.ndarray:
         """(V,) bool: vertices with a covered pixel of their own at ``size``."""

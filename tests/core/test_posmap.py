@@ -236,3 +236,28 @@ def test_regulariser_left_out_where_pixels_decide_keeps_the_minimiser(small_body
     flat = maps.reshape(2, -1, 3)[:, solver.pixels].transpose(1, 0, 2).reshape(-1, 6)
     reference = spsolve(full, solver.rows.T @ flat).reshape(-1, 2, 3).transpose(1, 0, 2)
     np.testing.assert_allclose(solver(maps, iterations=0), reference, atol=1e-6)
+
+
+def test_noise_is_measured_and_sets_the_smoothing(small_body, small_model, rng):
+    """The misfit of the exact fit measures the maps' noise; exact maps keep the exact lam (and
+    its answer); noisy maps get a lam that beats the exact one by far, more noise more lam."""
+    from densebody_addon.core import resample as rs
+    size = 128
+    t = _template(small_body, [size])
+    verts = small_model.forward(rng.normal(size=(3, 72)) * 0.3).vertices.astype(np.float64)
+    maps = np.ascontiguousarray(t.position_map(verts, size))
+    exact = t._least_squares(size, rs.EXACT_LAM)
+    np.testing.assert_array_equal(t.resample(maps, size), t.resample(maps, size, lam=1e-6))
+    noise = rng.normal(size=maps.shape)
+    lams = []
+    for sigma, gain in ((0.002, 0.85), (0.01, 0.6)):
+        noisy = maps + sigma * noise
+        _, measured = exact(noisy, 0, misfit=True)
+        np.testing.assert_allclose(measured, sigma, rtol=0.05)
+        lams.append(rs.lam_for_noise(measured, exact))
+        auto = np.linalg.norm(t.resample(noisy, size) - verts, axis=2).mean()
+        plain = np.linalg.norm(t.resample(noisy, size, lam=1e-6) - verts, axis=2).mean()
+        assert auto < gain * plain, (sigma, auto, plain)
+    assert np.all(lams[0] > rs.EXACT_LAM) and np.all(lams[1] > lams[0])
+    _, none = exact(maps, 0, misfit=True)
+    assert np.all(rs.lam_for_noise(none, exact) == rs.EXACT_LAM)
