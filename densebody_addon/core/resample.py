@@ -228,6 +228,7 @@ class LeastSquaresResampler:
         # the scale of the body's local shape, for lam_for_noise (from the first maps' fit
         # when there is no rest mesh)
         self.laplacian_scale = None
+        self._noise_rows = None
         if rest_vertices is not None:
             self._prepare_rest(np.asarray(rest_vertices, np.float64), sp)
             self.laplacian_scale = _rms(self.lap @ self.rest)
@@ -368,38 +369,47 @@ class LeastSquaresResampler:
         return out
 
     def misfit(self, maps, x):
-        """Root-mean-square misfit (N,) of vertices x (V, N, C) to the maps (N, S, S, C) over the
-        pixels, corrected for the degrees of freedom the fit used: for the fit of this
-        resampler with a tiny lam, an estimate of the maps' noise (in the maps' units)."""
+        """Root-mean-square misfit (N,) of vertices x (V, N, C) to the maps (N, S, S, C),
+        corrected for the degrees of freedom the fit used: after :meth:`solve` with a tiny
+        lam, an estimate of the maps' noise per component (in the maps' units).
+
+        Measured on every k-th pixel (about 6,000 of them: a 0.5% estimate, at an eighth of
+        the cost of all pixels at 256)."""
         flat, rows = self._pixel_values(maps)
         n, ch = maps.shape[0], maps.shape[3]
-        x2 = x.reshape(self.num_vertices, n * ch)
-        sq = np.empty(n * ch)
-
-        def chunk(cols):
-            r = self.rows @ x2[:, cols] - flat[rows, cols]
-            sq[cols] = np.einsum("pc,pc->c", r, r)
-
-        self._in_chunks(chunk, n * ch, 8 * ch)
+        if self._noise_rows is None:
+            take = np.arange(0, len(self.pixels), max(1, len(self.pixels) // 6000))
+            self._noise_rows = (take, self.rows[take])
+        take, sub = self._noise_rows
+        values = flat[self.pixels[take] if isinstance(rows, np.ndarray) else take]
+        r = sub @ x.reshape(self.num_vertices, n * ch) - values
+        sq = np.einsum("pc,pc->c", r, r).reshape(n, ch).sum(axis=1)
         if self.laplacian_scale is None:
             self.laplacian_scale = _rms(self.lap @ x[:, 0])
-        dof = max(len(self.pixels) - int(self.determined.sum()), 1) * ch
-        return np.sqrt(sq.reshape(n, ch).sum(axis=1) / dof)
+        # a residual's expected square is sigma^2 (1 - leverage); leverages average dof / P
+        kept = 1.0 - self.determined.sum() / len(self.pixels)
+        return np.sqrt(sq / (max(kept, 1e-3) * len(take) * ch))
 
-    def __call__(self, maps: np.ndarray, iterations: int = 1, misfit: bool = False):
-        """maps (N, S, S, C) -> (N, V, C) float64; with ``misfit``, also :meth:`misfit` of the
-        solution before refinement."""
+    def solve(self, maps) -> np.ndarray:
+        """The least-squares vertices (V, N, C) of maps (N, S, S, C), before any refinement."""
         n, s, _, ch = maps.shape
         x = np.ascontiguousarray(self.solve_system(self._right_hand_sides(maps)))
-        x = x.reshape(self.num_vertices, n, ch)
-        noise = self.misfit(maps, x) if misfit else None
-        if self.rest is not None and ch == 3 and len(self.refined):
-            act, und = self.active, self.refined
-            for _ in range(iterations):
-                current = (self.lap_act @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
-                turned, good = self._rest_delta_now(x)
-                change = np.where(good[..., None], turned - current, 0.0)        # (A, N, 3)
-                rhs = self.lap_t_ua @ change.reshape(len(act), -1)
-                x[und] += self.solve_uu(self.lam * rhs).reshape(len(und), n, ch)
-        out = x.transpose(1, 0, 2)
-        return (out, noise) if misfit else out
+        return x.reshape(self.num_vertices, n, ch)
+
+    def refine(self, x, iterations: int = 1) -> np.ndarray:
+        """Refinement rounds on x (V, N, C) from :meth:`solve`, in place; returns x."""
+        n, ch = x.shape[1:]
+        if self.rest is None or ch != 3 or not len(self.refined):
+            return x
+        act, und = self.active, self.refined
+        for _ in range(iterations):
+            current = (self.lap_act @ x.reshape(self.num_vertices, -1)).reshape(-1, n, ch)
+            turned, good = self._rest_delta_now(x)
+            change = np.where(good[..., None], turned - current, 0.0)            # (A, N, 3)
+            rhs = self.lap_t_ua @ change.reshape(len(act), -1)
+            x[und] += self.solve_uu(self.lam * rhs).reshape(len(und), n, ch)
+        return x
+
+    def __call__(self, maps: np.ndarray, iterations: int = 1) -> np.ndarray:
+        """maps (N, S, S, C) -> (N, V, C) float64: :meth:`solve`, then :meth:`refine`."""
+        return self.refine(self.solve(maps), iterations).transpose(1, 0, 2)

@@ -287,11 +287,19 @@ class UVTemplate:
                 out = self._least_squares(size, lam)(m, iterations)
             else:
                 exact = self._least_squares(size, rs.EXACT_LAM)
-                out, noise = exact(m, iterations, misfit=True)
-                lams = rs.lam_for_noise(noise, exact)
-                for value in np.unique(lams[lams != rs.EXACT_LAM]):
-                    pick = np.flatnonzero(lams == value)
-                    out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
+                x = exact.solve(m)
+                lams = rs.lam_for_noise(exact.misfit(m, x), exact)
+                keep = np.flatnonzero(lams == rs.EXACT_LAM)
+                if len(keep) == len(m):
+                    out = exact.refine(x, iterations).transpose(1, 0, 2)
+                else:
+                    out = np.empty((len(m), self.num_vertices, m.shape[3]))
+                    if len(keep):
+                        out[keep] = exact.refine(np.ascontiguousarray(x[:, keep]),
+                                                 iterations).transpose(1, 0, 2)
+                    for value in np.unique(lams[lams != rs.EXACT_LAM]):
+                        pick = np.flatnonzero(lams == value)
+                        out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
         elif method == "bilinear":
             out = rs.resample_bilinear(m, self.texcoords, self.vt_to_v, self.num_vertices)
         elif method == "densebody":

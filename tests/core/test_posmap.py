@@ -252,12 +252,18 @@ def test_noise_is_measured_and_sets_the_smoothing(small_body, small_model, rng):
     lams = []
     for sigma, gain in ((0.002, 0.85), (0.01, 0.6)):
         noisy = maps + sigma * noise
-        _, measured = exact(noisy, 0, misfit=True)
+        measured = exact.misfit(noisy, exact.solve(noisy))
         np.testing.assert_allclose(measured, sigma, rtol=0.05)
         lams.append(rs.lam_for_noise(measured, exact))
         auto = np.linalg.norm(t.resample(noisy, size) - verts, axis=2).mean()
         plain = np.linalg.norm(t.resample(noisy, size, lam=1e-6) - verts, axis=2).mean()
         assert auto < gain * plain, (sigma, auto, plain)
     assert np.all(lams[0] > rs.EXACT_LAM) and np.all(lams[1] > lams[0])
-    _, none = exact(maps, 0, misfit=True)
+    none = exact.misfit(maps, exact.solve(maps))
     assert np.all(rs.lam_for_noise(none, exact) == rs.EXACT_LAM)
+    # one batch of exact and noisy maps: each map as if it came alone with its own lam
+    mixed = np.concatenate([maps[:2], maps[2:] + 0.01 * noise[2:]])
+    out = t.resample(mixed, size)
+    np.testing.assert_allclose(out[:2], t.resample(maps[:2], size, lam=1e-6), atol=1e-6)
+    np.testing.assert_allclose(out[2], t.resample(mixed[2], size, lam=float(lams[1][2])),
+                               atol=1e-6)
