@@ -283,23 +283,8 @@ class UVTemplate:
         if m.shape[1:3] != (size, size):
             raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
         if method == "lsq":
-            if lam is not None:
-                out = self._least_squares(size, lam)(m, iterations)
-            else:
-                exact = self._least_squares(size, rs.EXACT_LAM)
-                x = exact.solve(m)
-                lams = rs.lam_for_noise(exact.misfit(m, x), exact)
-                keep = np.flatnonzero(lams == rs.EXACT_LAM)
-                if len(keep) == len(m):
-                    out = exact.refine(x, iterations).transpose(1, 0, 2)
-                else:
-                    out = np.empty((len(m), self.num_vertices, m.shape[3]))
-                    if len(keep):
-                        out[keep] = exact.refine(np.ascontiguousarray(x[:, keep]),
-                                                 iterations).transpose(1, 0, 2)
-                    for value in np.unique(lams[lams != rs.EXACT_LAM]):
-                        pick = np.flatnonzero(lams == value)
-                        out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
+            out = (self._least_squares(size, lam)(m, iterations) if lam is not None else
+                   self._resample_by_noise(m, size, iterations))
         elif method == "bilinear":
             out = rs.resample_bilinear(m, self.texcoords, self.vt_to_v, self.num_vertices)
         elif method == "densebody":
@@ -308,6 +293,25 @@ class UVTemplate:
         else:
             raise ValueError(f"unknown method {method!r} (one of {rs.METHODS})")
         return out[0] if single else out
+
+    def _resample_by_noise(self, m, size, iterations):
+        """lsq with each map's lam from its measured noise (maps that keep the exact lam are
+        refined from the exact solve; the others are solved again with theirs)."""
+        from . import resample as rs
+        exact = self._least_squares(size, rs.EXACT_LAM)
+        x = exact.solve(m)
+        lams = rs.lam_for_noise(exact.misfit(m, x), exact)
+        keep = np.flatnonzero(lams == rs.EXACT_LAM)
+        if len(keep) == len(m):
+            return exact.refine(x, iterations).transpose(1, 0, 2)
+        out = np.empty((len(m), self.num_vertices, m.shape[3]))
+        if len(keep):
+            x = exact.refine(np.ascontiguousarray(x[:, keep]), iterations)
+            out[keep] = x.transpose(1, 0, 2)
+        for value in np.unique(lams[lams != rs.EXACT_LAM]):
+            pick = np.flatnonzero(lams == value)
+            out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
+        return out
 
     def _least_squares(self, size, lam):
         """The lsq resampler of ``size`` and ``lam``, factorised on first use."""
