@@ -330,7 +330,7 @@ def accuracy_section(body):
         shares.append((size, 1 - own.mean(), 1 - determined.mean()))
         for name, maps in variants.items():
             decoded = maps.decode() if hasattr(maps, "decode") else maps
-            lam = rs.lam_for_noise(solver.misfit(decoded, solver.solve(decoded)), solver)
+            lam = rs.lam_for_noise(solver.noise(decoded), solver)
             runs = [("lsq", {}, f"{np.median(lam):.2g}")]
             if name.startswith("noise"):
                 runs.append(("lsq, lam 1e-6", {"lam": rs.EXACT_LAM}, "1e-06"))

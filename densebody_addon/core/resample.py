@@ -67,6 +67,37 @@ def resample_densebody(maps: np.ndarray, mask: np.ndarray, texcoords: np.ndarray
     return _per_vertex_mean(total / np.maximum(count, 1)[None, :, None], vt_to_v, num_vertices)
 
 
+def noise_projector(lookup: Lookup, max_faces: int = 2000, per_face: int = 8):
+    """What measures a map's noise without fitting the mesh: inside one triangle the map of any
+    mesh is affine in the barycentric weights, so the part of a triangle's pixel values that no
+    affine function explains is noise alone.
+
+    Returns ``(Q, pixels, dof)``: Q (R, K) scipy CSR, the residual projections
+    ``I - B B^+`` (B the weights) of ``per_face`` pixels spread over the triangle (5 on small
+    maps), of up to ``max_faces`` triangles that have that many, over the image pixels
+    ``pixels`` (K,); ``|Q m|^2 / dof`` estimates the noise variance of each channel of m
+    (K, C), without bias for independent noise.
+    """
+    import scipy.sparse as sp
+    order = np.argsort(lookup.face, kind="stable")
+    _, start, count = np.unique(lookup.face[order], return_index=True, return_counts=True)
+    k = per_face if np.sum(count >= per_face) >= max_faces // 10 else 5   # small maps: 5
+    pick = np.flatnonzero(count >= k)
+    if not len(pick):
+        return None, np.zeros(0, np.int64), 0
+    pick = pick[np.unique(np.linspace(0, len(pick) - 1, min(max_faces, len(pick))).astype(int))]
+    spread = np.rint(np.linspace(0, 1, k)[None] * (count[pick, None] - 1)).astype(np.int64)
+    idx = order[start[pick, None] + spread]                                 # (G, k) pixels
+    b = lookup.bary[idx].astype(np.float64)                                  # (G, k, 3)
+    proj = np.eye(k) - b @ np.linalg.pinv(b)                                 # (G, k, k)
+    dof = int(np.sum(k - np.linalg.matrix_rank(b)))
+    rows = np.repeat(np.arange(idx.size).reshape(idx.shape), k, axis=1).ravel()
+    cols = np.repeat(idx[:, None, :], k, axis=1).ravel()
+    used, compact = np.unique(cols, return_inverse=True)
+    q = sp.csr_matrix((proj.ravel(), (rows, compact.reshape(-1))), shape=(idx.size, len(used)))
+    return q, lookup.pixel[used], dof
+
+
 def _rms(vectors):
     return float(np.sqrt(np.mean(np.sum(vectors * vectors, axis=-1))))
 
@@ -225,10 +256,11 @@ class LeastSquaresResampler:
         self._system = system.tocsr()
         self.solve_system = spd_solver(system)
         self.rest = None
-        # the scale of the body's local shape, for lam_for_noise (from the first maps' fit
+        # the scale of the body's local shape, for lam_for_noise (from a fit of the first maps
         # when there is no rest mesh)
         self.laplacian_scale = None
-        self._noise_rows = None
+        self.lookup = lookup
+        self._noise = None
         if rest_vertices is not None:
             self._prepare_rest(np.asarray(rest_vertices, np.float64), sp)
             self.laplacian_scale = _rms(self.lap @ self.rest)
@@ -368,27 +400,25 @@ class LeastSquaresResampler:
         self._in_chunks(chunk, flat.shape[1], 8 * maps.shape[3])
         return out
 
-    def misfit(self, maps, x):
-        """Root-mean-square misfit (N,) of vertices x (V, N, C) to the maps (N, S, S, C),
-        corrected for the degrees of freedom the fit used: after :meth:`solve` with a tiny
-        lam, an estimate of the maps' noise per component (in the maps' units).
-
-        Measured on every k-th pixel (about 6,000 of them: a 0.5% estimate, at an eighth of
-        the cost of all pixels at 256)."""
-        flat, rows = self._pixel_values(maps)
-        n, ch = maps.shape[0], maps.shape[3]
-        if self._noise_rows is None:
-            take = np.arange(0, len(self.pixels), max(1, len(self.pixels) // 6000))
-            self._noise_rows = (take, self.rows[take])
-        take, sub = self._noise_rows
-        values = flat[self.pixels[take] if isinstance(rows, np.ndarray) else take]
-        r = sub @ x.reshape(self.num_vertices, n * ch) - values
-        sq = np.einsum("pc,pc->c", r, r).reshape(n, ch).sum(axis=1)
-        if self.laplacian_scale is None:
-            self.laplacian_scale = _rms(self.lap @ x[:, 0])
-        # a residual's expected square is sigma^2 (1 - leverage); leverages average dof / P
-        kept = 1.0 - self.determined.sum() / len(self.pixels)
-        return np.sqrt(sq / (max(kept, 1e-3) * len(take) * ch))
+    def noise(self, maps) -> np.ndarray:
+        """The maps' noise (N,), per component, in their units: what no affine function explains
+        inside triangles (:func:`noise_projector`); no fit of the mesh needed."""
+        if self._noise is None:
+            self._noise = noise_projector(self.lookup)
+        if self.laplacian_scale is None:   # no rest mesh: the first map's shape instead
+            self.laplacian_scale = _rms(self.lap @ self.solve(maps[:1])[:, 0])
+        q, pixels, dof = self._noise
+        n, s, _, ch = maps.shape
+        if q is None:
+            return np.zeros(n)
+        pixel_major = maps.transpose(1, 2, 0, 3)
+        if pixel_major.flags.c_contiguous:
+            values = pixel_major.reshape(s * s, n * ch)[pixels]
+        else:
+            values = np.take(maps.reshape(n, s * s, ch), pixels, axis=1)
+            values = values.transpose(1, 0, 2).reshape(len(pixels), n * ch)
+        r = q @ values.astype(np.float64)
+        return np.sqrt(np.einsum("rc,rc->c", r, r).reshape(n, ch).sum(axis=1) / (dof * ch))
 
     def solve(self, maps) -> np.ndarray:
         """The least-squares vertices (V, N, C) of maps (N, S, S, C), before any refinement."""

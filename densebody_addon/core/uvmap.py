@@ -267,9 +267,10 @@ class UVTemplate:
         maps: metric maps (H, W, 3) / (N, H, W, 3) or :class:`posmap.EncodedMaps`.
         ``lam`` (lsq): weight of the smoothness term (relative, see
         :class:`resample.LeastSquaresResampler`). By default it is chosen per map from the map's
-        noise, measured as the misfit of an exact fit: exact maps (float, 16-bit) keep 1e-6
-        and come back exact where the pixels determine a vertex; noisy ones (8-bit, or a
-        network's predictions) get the smoothing that measured best for that noise (see
+        noise (what no affine function explains inside triangles, see
+        :func:`resample.noise_projector`): exact maps (float, 16-bit) keep 1e-6 and come back
+        exact where the pixels determine a vertex; noisy ones (8-bit, or a network's
+        predictions) get the smoothing that measured best for that noise (see
         :func:`resample.lam_for_noise`). ``iterations`` (lsq): rounds that carry the rest
         shape's local detail into vertices without data (needs ``rest_vertices``).
         """
@@ -295,20 +296,14 @@ class UVTemplate:
         return out[0] if single else out
 
     def _resample_by_noise(self, m, size, iterations):
-        """lsq with each map's lam from its measured noise (maps that keep the exact lam are
-        refined from the exact solve; the others are solved again with theirs)."""
+        """lsq with each map's lam set by its measured noise (one solve per map)."""
         from . import resample as rs
         exact = self._least_squares(size, rs.EXACT_LAM)
-        x = exact.solve(m)
-        lams = rs.lam_for_noise(exact.misfit(m, x), exact)
-        keep = np.flatnonzero(lams == rs.EXACT_LAM)
-        if len(keep) == len(m):
-            return exact.refine(x, iterations).transpose(1, 0, 2)
+        lams = rs.lam_for_noise(exact.noise(m), exact)
+        if np.all(lams == rs.EXACT_LAM):
+            return exact(m, iterations)
         out = np.empty((len(m), self.num_vertices, m.shape[3]))
-        if len(keep):
-            x = exact.refine(np.ascontiguousarray(x[:, keep]), iterations)
-            out[keep] = x.transpose(1, 0, 2)
-        for value in np.unique(lams[lams != rs.EXACT_LAM]):
+        for value in np.unique(lams):
             pick = np.flatnonzero(lams == value)
             out[pick] = self._least_squares(size, float(value))(m[pick], iterations)
         return out

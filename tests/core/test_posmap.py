@@ -239,8 +239,9 @@ def test_regulariser_left_out_where_pixels_decide_keeps_the_minimiser(small_body
 
 
 def test_noise_is_measured_and_sets_the_smoothing(small_body, small_model, rng):
-    """The misfit of the exact fit measures the maps' noise; exact maps keep the exact lam (and
-    its answer); noisy maps get a lam that beats the exact one by far, more noise more lam."""
+    """What no affine function explains inside triangles measures the maps' noise; exact maps
+    keep the exact lam (and its answer); noisy maps get a lam that beats the exact one by far,
+    more noise more lam."""
     from densebody_addon.core import resample as rs
     size = 128
     t = _template(small_body, [size])
@@ -252,14 +253,14 @@ def test_noise_is_measured_and_sets_the_smoothing(small_body, small_model, rng):
     lams = []
     for sigma, gain in ((0.002, 0.85), (0.01, 0.6)):
         noisy = maps + sigma * noise
-        measured = exact.misfit(noisy, exact.solve(noisy))
-        np.testing.assert_allclose(measured, sigma, rtol=0.05)
+        measured = exact.noise(noisy)
+        np.testing.assert_allclose(measured, sigma, rtol=0.1)
         lams.append(rs.lam_for_noise(measured, exact))
         auto = np.linalg.norm(t.resample(noisy, size) - verts, axis=2).mean()
         plain = np.linalg.norm(t.resample(noisy, size, lam=1e-6) - verts, axis=2).mean()
         assert auto < gain * plain, (sigma, auto, plain)
     assert np.all(lams[0] > rs.EXACT_LAM) and np.all(lams[1] > lams[0])
-    none = exact.misfit(maps, exact.solve(maps))
+    none = exact.noise(maps)
     assert np.all(rs.lam_for_noise(none, exact) == rs.EXACT_LAM)
     # one batch of exact and noisy maps: each map as if it came alone with its own lam
     mixed = np.concatenate([maps[:2], maps[2:] + 0.01 * noise[2:]])
