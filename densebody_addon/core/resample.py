@@ -67,7 +67,7 @@ def resample_densebody(maps: np.ndarray, mask: np.ndarray, texcoords: np.ndarray
     return _per_vertex_mean(total / np.maximum(count, 1)[None, :, None], vt_to_v, num_vertices)
 
 
-def noise_projector(lookup: Lookup, max_faces: int = 2000, per_face: int = 8):
+def noise_projector(lookup: Lookup, max_faces: int = 800, per_face: int = 6):
     """What measures a map's noise without fitting the mesh: inside one triangle the map of any
     mesh is affine in the barycentric weights, so the part of a triangle's pixel values that no
     affine function explains is noise alone.
