@@ -287,9 +287,12 @@ class EncodedMaps:
         return EncodedMaps(q, self.offset, self.scale, self.encoding, self.mask, bits)
 
     def decode(self) -> np.ndarray:
-        out = self.offset[:, None, None, :] + self.maps * self.scale[:, None, None, :]
-        out[:, ~self.mask] = 0
-        return out.astype(np.float32 if self.maps.dtype != np.float64 else np.float64)
+        """Metric maps (N, S, S, 3), float32 (float64 for float64 maps); 0 off the mask."""
+        dtype = np.float64 if self.maps.dtype == np.float64 else np.float32
+        out = self.maps * self.scale.astype(dtype)[:, None, None, :]
+        out += self.offset.astype(dtype)[:, None, None, :]
+        np.copyto(out, 0, where=~self.mask[None, :, :, None])   # faster than out[:, ~mask] = 0
+        return out
 
 
 def encode(maps: np.ndarray, mask: np.ndarray, vertices: np.ndarray, encoding: str,

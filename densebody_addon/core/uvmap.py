@@ -300,8 +300,12 @@ class UVTemplate:
         from . import resample as rs
         exact = self._least_squares(size, rs.EXACT_LAM)
         lams = rs.lam_for_noise(exact.noise(m), exact)
-        if np.all(lams == rs.EXACT_LAM):
-            return exact(m, iterations)
+        level = np.log10(lams)
+        if lams.min() > rs.EXACT_LAM and np.ptp(level) <= 0.5:
+            # maps alike (two neighbouring levels of the grid): one lam, one solve of the batch
+            lams[:] = 10.0 ** (np.round(4 * np.median(level)) / 4)
+        if np.all(lams == lams[0]):
+            return self._least_squares(size, float(lams[0]))(m, iterations)
         out = np.empty((len(m), self.num_vertices, m.shape[3]))
         for value in np.unique(lams):
             pick = np.flatnonzero(lams == value)
