@@ -268,6 +268,8 @@ def maps_speed_section(body):
         ratio = f"{t_textbook / t_lsq:,.0f}x" if it == 0 else ""
         rows.append(f"| resample lsq, {it} refinement rounds{' (default)' if it == 1 else ''}, "
                     f"batch 64 | {1 / t_lsq:,.0f} maps/s | {base} | {ratio} |")
+        if it == 1:
+            lsq_default = 1 / t_lsq
     t_one = median_time(lambda: t.resample(maps[0], 256))
     rows.append(f"| resample lsq (default), one map | {t_one * 1e3:.1f} ms ({1 / t_one:,.0f} maps/s) "
                 f"| | |")
@@ -297,7 +299,12 @@ def maps_speed_section(body):
             f"a pixel; REFERENCE.md measured about 2.4 ms on this kind of machine, so this run "
             f"went {per_pixel / 2.4e-3:.1f}x slower than that (a shared VM; figures from one run "
             "to the next vary by up to 2x, the ratios much less).",
-            "", "Goals: lookup tables at 512 in <= 2 s; >= 1,000 maps/s; lsq >= 200 maps/s."]
+            "", "Goals: lookup tables at 512 in <= 2 s; >= 1,000 maps/s; lsq >= 200 maps/s. "
+            f"Measured here: {t_lookup:.2f} s, {1 / t_maps8:,.0f} maps/s (batch 8), "
+            f"{lsq_default:,.0f} maps/s (lsq default); at REFERENCE's machine speed (this run's "
+            f"figures times {per_pixel / 2.4e-3:.1f}): {t_lookup / (per_pixel / 2.4e-3):.2f} s, "
+            f"{per_pixel / 2.4e-3 / t_maps8:,.0f} and {lsq_default * per_pixel / 2.4e-3:,.0f} "
+            "maps/s."]
 
 
 def accuracy_section(body):
