@@ -111,7 +111,7 @@ def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq"):
         raise ValueError(f"{path}: the map is {rgb.shape[1]}x{rgb.shape[0]}; expected a square")
     mask = template.lookup(size).mask
     decoded = os.path.isfile(path + ".json")
-    maps = images.load_position_map(path, mask) if decoded else rgb[None]
+    maps = images.load_position_map(path, mask, rgb) if decoded else rgb[None]
     vertices = template.resample(maps, size, method)[0]
     obj = template_mesh(os.path.splitext(os.path.basename(path))[0], template, vertices)
     image = bpy.data.images.load(path, check_existing=False)

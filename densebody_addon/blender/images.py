@@ -130,13 +130,14 @@ def save_position_map(path, maps, index: int = 0, bits: int = 16) -> str:
     return sidecar
 
 
-def load_position_map(path, mask: np.ndarray):
-    """Read a map written by :func:`save_position_map` as an ``EncodedMaps`` of one map."""
+def load_position_map(path, mask: np.ndarray, rgb: np.ndarray = None):
+    """Read a map written by :func:`save_position_map` as an ``EncodedMaps`` of one map
+    (``rgb``: its pixels, when they have been read already)."""
     import json
     from ..core.posmap import EncodedMaps
     path = os.fspath(path)
     with open(path + ".json") as fh:
         info = json.load(fh)
-    rgb = load_image(path)
+    rgb = load_image(path) if rgb is None else rgb
     return EncodedMaps(rgb[None], np.array([info["offset"]]), np.array([info["scale"]]),
                        info["encoding"], mask, info.get("bits"))

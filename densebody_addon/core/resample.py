@@ -214,8 +214,8 @@ class LeastSquaresResampler:
     # took a third of the time on 8-bit maps; 15 began to lose at 512.
     cluster_cells = 25
 
-    def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int, lam: float = 1e-6,
-                 rest_vertices=None, threads: int = None):
+    def __init__(self, lookup: Lookup, faces: np.ndarray, num_vertices: int,
+                 lam: float = EXACT_LAM, rest_vertices=None, threads: int = None):
         import os
         import scipy.sparse as sp
         self.threads = min(4, os.cpu_count() or 1) if threads is None else max(1, int(threads))
@@ -237,7 +237,7 @@ class LeastSquaresResampler:
         self.faces = np.asarray(faces)
         # Determined vertices do not move when the regulariser's target moves (measured with a
         # tiny weight, so that it is a property of the pixels, not of lam).
-        probe_lam = 1e-6 * self.data_scale
+        probe_lam = EXACT_LAM * self.data_scale
         probe = np.random.default_rng(0).normal(size=(num_vertices, 3))
         moved = spd_solver(normal + probe_lam * reg + pin)(probe_lam * (reg @ probe))
         self.determined = np.linalg.norm(moved, axis=1) < 1e-4 * np.sqrt(3)
@@ -361,15 +361,17 @@ class LeastSquaresResampler:
         out = np.stack([np.sum(per_vertex[i] * delta0, axis=0) for i in range(3)], axis=2)
         return out, np.repeat(good, self.cluster_counts, axis=0)
 
-    def _pixel_values(self, maps):
-        """(values, rows): ``values[rows]`` is (P, N*C), the maps' values at the lookup's
-        pixels, without a copy when the maps are ``position_map``'s pixel-major view."""
+    @staticmethod
+    def _values_at(maps, pixels):
+        """(values, rows): ``values[rows]`` is (K, N*C), the maps' values at the image pixels
+        ``pixels`` (K,), without a copy of the batch when the maps are ``position_map``'s
+        pixel-major view."""
         n, s, _, ch = maps.shape
         pixel_major = maps.transpose(1, 2, 0, 3)
         if pixel_major.flags.c_contiguous:
-            return pixel_major.reshape(s * s, n * ch), self.pixels
-        flat = np.take(maps.reshape(n, s * s, ch), self.pixels, axis=1)
-        return flat.transpose(1, 0, 2).reshape(len(self.pixels), n * ch), slice(None)
+            return pixel_major.reshape(s * s, n * ch), pixels
+        flat = np.take(maps.reshape(n, s * s, ch), pixels, axis=1)
+        return flat.transpose(1, 0, 2).reshape(len(pixels), n * ch), slice(None)
 
     def _in_chunks(self, work, columns, step):
         """work(column slice) for slices of ``step`` columns, on up to ``threads`` threads:
@@ -391,7 +393,7 @@ class LeastSquaresResampler:
         In chunks of 8 maps, so that the pixel rows, their float64 copy and the product stay in
         the cache (a third faster than one pass over the batch here).
         """
-        flat, rows = self._pixel_values(maps)
+        flat, rows = self._values_at(maps, self.pixels)
         out = np.empty((self.num_vertices, flat.shape[1]), order="F")
 
         def chunk(cols):
@@ -408,16 +410,11 @@ class LeastSquaresResampler:
         if self.laplacian_scale is None:   # no rest mesh: the first map's shape instead
             self.laplacian_scale = _rms(self.lap @ self.solve(maps[:1])[:, 0])
         q, pixels, dof = self._noise
-        n, s, _, ch = maps.shape
+        n, ch = maps.shape[0], maps.shape[3]
         if q is None:
             return np.zeros(n)
-        pixel_major = maps.transpose(1, 2, 0, 3)
-        if pixel_major.flags.c_contiguous:
-            values = pixel_major.reshape(s * s, n * ch)[pixels]
-        else:
-            values = np.take(maps.reshape(n, s * s, ch), pixels, axis=1)
-            values = values.transpose(1, 0, 2).reshape(len(pixels), n * ch)
-        r = q @ values.astype(np.float64)
+        values, rows = self._values_at(maps, pixels)
+        r = q @ values[rows].astype(np.float64)
         return np.sqrt(np.einsum("rc,rc->c", r, r).reshape(n, ch).sum(axis=1) / (dof * ch))
 
     def solve(self, maps) -> np.ndarray:

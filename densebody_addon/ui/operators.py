@@ -18,6 +18,14 @@ def _message(err):
     return err.args[0] if isinstance(err, KeyError) and err.args else str(err)
 
 
+def _make_active(context, obj):
+    """The only selected object, and the active one."""
+    for other in context.selected_objects:
+        other.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+
+
 def active_body(context):
     obj = context.active_object
     return obj if obj is not None and obj.type == "MESH" and obj.densebody.is_body else None
@@ -50,10 +58,7 @@ class DENSEBODY_OT_add_body(bpy.types.Operator):
         props.template_path = settings.template_path
         props.model_path = settings.model_path
         props.is_body = True
-        for other in context.selected_objects:
-            other.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        _make_active(context, obj)
         return {"FINISHED"}
 
 
@@ -90,10 +95,7 @@ class DENSEBODY_OT_mesh_from_map(bpy.types.Operator):
         if not decoded:
             self.report({"WARNING"}, f"{self.filepath}: no .json decode parameters beside it; "
                                      "the mesh is in the map's own units")
-        for other in context.selected_objects:
-            other.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        _make_active(context, obj)
         return {"FINISHED"}
 
 
