@@ -14,6 +14,7 @@ import tracemalloc
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PX_OFFSET = np.array([128.0, 90.0, 40.0], np.float32)   # maps in image pixels: 180 px a metre
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "bench"))
 
@@ -316,7 +317,9 @@ def accuracy_section(body):
              f"{len(frames)} posed and shaped frames of the real-size body. float: metric float32 "
              "maps; png16 / png8: bbox-encoded maps quantised exactly as the PNG files are "
              "(the file round trip is tested to reproduce it); noise N mm: float maps plus "
-             "Gaussian noise of N mm on each component, as a network's prediction might be. "
+             "Gaussian noise of N mm on each component, as a network's prediction might be; 'in mm' / "
+             "'in image px' the same maps in millimetres and in image pixels (180 px a metre, "
+             "offset), the result converted back: the resample does not depend on units. "
              "`lsq` uses its defaults: 1 refinement round, lam chosen per map from the map's "
              "measured noise (column lam; 1e-6 is the exact lam); `lsq, lam 1e-6` forces the "
              "exact lam, for comparison. 'determined': vertices the pixels determine (the "
@@ -330,21 +333,26 @@ def accuracy_section(body):
         exact = np.ascontiguousarray(t.position_map(frames.astype(np.float32), size))
         noise = np.random.default_rng(size).normal(size=exact.shape).astype(np.float32)
         variants = {"float": exact, "png16": enc.quantized(16), "png8": enc.quantized(8),
-                    "noise 2 mm": exact + 0.002 * noise, "noise 5 mm": exact + 0.005 * noise}
+                    "noise 2 mm": exact + 0.002 * noise, "noise 5 mm": exact + 0.005 * noise,
+                    "noise 5 mm, in mm": (exact + 0.005 * noise) * 1000,
+                    "noise 5 mm, in image px": (exact + 0.005 * noise) * 180 + PX_OFFSET}
+        units = {"noise 5 mm, in mm": (1000.0, 0.0), "noise 5 mm, in image px": (180.0, PX_OFFSET)}
         own = t.vertices_with_pixels(size)
         solver = t._least_squares(size, rs.EXACT_LAM)
         determined = solver.determined
         shares.append((size, 1 - own.mean(), 1 - determined.mean()))
         for name, maps in variants.items():
             decoded = maps.decode() if hasattr(maps, "decode") else maps
-            lam = rs.lam_for_noise(solver.noise(decoded), solver)
+            lam = rs.lam_for_noise(*solver.noise_and_laplacian_scale(decoded), solver)
             runs = [("lsq", {}, f"{np.median(lam):.2g}")]
             if name.startswith("noise"):
                 runs.append(("lsq, lam 1e-6", {"lam": rs.EXACT_LAM}, "1e-06"))
             runs += [("bilinear", {"method": "bilinear"}, ""),
                      ("densebody", {"method": "densebody"}, "")]
+            scale, shift = units.get(name, (1.0, 0.0))
             for label, kwargs, lam_text in runs:
-                err = np.linalg.norm(t.resample(maps, size, **kwargs) - frames, axis=2) * 1000
+                back = (t.resample(maps, size, **kwargs) - shift) / scale
+                err = np.linalg.norm(back - frames, axis=2) * 1000
                 lines.append(f"| {size} | {name} | {label} | {lam_text} | {err.mean():.3f} | "
                              f"{np.median(err):.3f} | {err.max():.1f} | "
                              f"{err[:, determined].mean():.4f} | {err[:, ~own].mean():.2f} |")

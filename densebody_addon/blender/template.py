@@ -33,7 +33,15 @@ def template_from_file(mesh_path, smpl_path=None, object_name=None, uv_layer=Non
             "triangles": "model f" if smpl_path else "polygon fans from the first corner"}
     template, unmatched = build_template(len(mesh.vertices), mesh.loop_start, mesh.loop_total,
                                          mesh.corner_v, mesh.corner_uv, model_faces, meta)
-    template.rest_vertices = mesh.vertices.astype(np.float32)
+    if smpl_path is not None:
+        # the model's frame and units (metres, y up), whatever the mesh file used
+        fit = report["model_fit"]
+        rest = fit["scale"] * mesh.vertices @ np.asarray(fit["rotation"]).T + fit["translation"]
+        template.meta["rest_frame"] = "model"
+    else:
+        rest = mesh.vertices
+        template.meta["rest_frame"] = "mesh file"
+    template.rest_vertices = rest.astype(np.float32)
     report["unmatched_model_triangles"] = unmatched.tolist()
     if len(unmatched) and not allow_unmatched:
         raise TemplateError(f"{mesh.source}: {len(unmatched)} triangles of {smpl_path} lie in no "

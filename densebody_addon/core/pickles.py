@@ -1,14 +1,19 @@
 """Reading and writing SMPL-style pickles without chumpy, scipy or arbitrary code.
 
 The official SMPL model files were written by Python 2. They hold NumPy arrays, chumpy ``Ch``
-objects (whose pickled state is a dict with the array under ``'x'``) and ``scipy.sparse``
-matrices (state dict with ``data, indices, indptr, _shape``). :func:`load` reads them through an
-unpickler that resolves only an allow-list of globals; every other global (``os.system``,
-``builtins.eval``...) is refused *before* anything is called. Chumpy and sparse objects come
-back as plain NumPy arrays.
+objects and ``scipy.sparse`` matrices. A ``Ch``'s pickled state is chumpy's ``__getstate__``:
+the object's ``__dict__`` without ``_parents`` and ``_cache``, so ``x`` (the array) beside
+``_dirty_vars`` (a Python ``set``), ``_itr``, ``_make_dense``, ``_make_sparse`` and
+``_depends_on_deps`` (a dict). A sparse matrix's state is its ``__dict__``: ``data, indices,
+indptr, _shape, maxprint`` and, from old scipy, ``format``. :func:`load` reads them through an
+unpickler that resolves only an allow-list of globals, under their Python 3 and Python 2 names
+(``copy_reg._reconstructor``, ``__builtin__.object`` / ``set`` / ``frozenset``): every other
+global (``os.system``, ``builtins.eval``, ``numpy.save``...) is refused *before* anything is
+called. Chumpy and sparse objects come back as plain NumPy arrays.
 
 :func:`dump_py2` writes the same layout (protocol 2, Python-2 ``str`` opcodes, chumpy and scipy
-class paths) so that the synthetic body can be stored exactly as the licensed files are.
+class paths, the full object states) so that the synthetic body is stored as the licensed files
+are.
 """
 from __future__ import annotations
 
@@ -27,23 +32,33 @@ class UnsafePickleError(pickle.UnpicklingError):
 
 
 class ChumpyArray:
-    """Stand-in for ``chumpy.ch.Ch``: keeps the pickled state, exposes the array."""
+    """Stand-in for ``chumpy.ch.Ch``: reads the pickled state, exposes the array.
+
+    ``dirty`` (writing only): whether ``_dirty_vars`` holds ``'x'``, as it does in some of the
+    official files (a ``Ch`` whose value was set and never read back).
+    """
 
     pickle_path = ("chumpy.ch", "Ch")
 
-    def __init__(self, x=None):
+    def __init__(self, x=None, dirty=False):
         self.x = None if x is None else np.asarray(x)
+        self.dirty = bool(dirty)
 
     def __setstate__(self, state):
         if not isinstance(state, dict) or "x" not in state:
             raise pickle.UnpicklingError("chumpy Ch state has no 'x' array")
-        self.x = np.asarray(state["x"])
+        self.x = state["x"]   # the rest of chumpy's state says nothing about the value
 
     def __reduce__(self):
-        return (copyreg.__newobj__, (type(self),), {"x": self.x})
+        # chumpy's Ch.__getstate__: __dict__ minus _parents and _cache
+        state = {"x": self.x, "_dirty_vars": {"x"} if self.dirty else set(), "_itr": None,
+                 "_make_dense": False, "_make_sparse": False,
+                 "_depends_on_deps": {"x": {"value": None, "date": -1, "out_of_date": True}}}
+        return (copyreg.__newobj__, (type(self),), state)
 
     def to_array(self) -> np.ndarray:
-        return np.asarray(self.x)
+        x = self.x
+        return x.to_array() if isinstance(x, (ChumpyArray, SparseMatrix)) else np.asarray(x)
 
 
 class SparseMatrix:
@@ -52,9 +67,11 @@ class SparseMatrix:
     pickle_path = ("scipy.sparse.csc", "csc_matrix")
     default_format = "csc"
 
-    def __init__(self, shape=None, data=None, indices=None, indptr=None, row=None, col=None):
+    def __init__(self, shape=None, data=None, indices=None, indptr=None, row=None, col=None,
+                 old_scipy=True):
         self.format, self.shape = self.default_format, shape
         self.data, self.indices, self.indptr, self.row, self.col = data, indices, indptr, row, col
+        self.old_scipy = old_scipy   # writing only: old scipy kept ``format`` in the state
 
     def __setstate__(self, state):
         if not isinstance(state, dict):
@@ -65,8 +82,14 @@ class SparseMatrix:
             setattr(self, key, state.get(key))
 
     def __reduce__(self):
-        state = {"_shape": tuple(self.shape), "maxprint": 50, "data": self.data,
-                 "indices": self.indices, "indptr": self.indptr}
+        # the matrix's __dict__, as scipy of the SMPL files' time pickled it
+        state = {"_shape": tuple(int(s) for s in self.shape), "maxprint": 50}
+        if self.old_scipy:
+            state.update(format=self.default_format, _has_sorted_indices=True)
+        if self.default_format == "coo":
+            state.update(row=self.row, col=self.col, data=self.data)
+        else:
+            state.update(data=self.data, indices=self.indices, indptr=self.indptr)
         return (copyreg.__newobj__, (type(self),), state)
 
     @classmethod
@@ -114,6 +137,23 @@ def _safe_reconstructor(cls, base, state):
     return object.__new__(cls)
 
 
+_CONTAINERS = {"set": set, "frozenset": frozenset}
+
+
+def _safe_container(kind):
+    """``set`` / ``frozenset`` as a pickle calls them: on a list or tuple of items only."""
+    def build(items=()):
+        if not isinstance(items, (list, tuple)):
+            raise UnsafePickleError(f"{kind}() of a {type(items).__name__}: only a list or tuple "
+                                    "of items is allowed")
+        return _CONTAINERS[kind](items)
+    build.__name__ = kind
+    return build
+
+
+_SAFE_CONTAINERS = {kind: _safe_container(kind) for kind in _CONTAINERS}
+
+
 def _latin1_encode(text, encoding="latin1"):
     """``_codecs.encode`` as Python 3 uses it to store bytes at protocol 2."""
     if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
@@ -142,10 +182,12 @@ def _allowed_global(module: str, name: str):
     if module.startswith("scipy.sparse"):
         return {"csc_matrix": SparseMatrix, "csr_matrix": CsrMatrix,
                 "coo_matrix": CooMatrix}.get(name)
-    if (module, name) == ("copyreg", "_reconstructor"):
+    if module in ("copyreg", "copy_reg") and name == "_reconstructor":
         return _safe_reconstructor
-    if (module, name) == ("builtins", "object"):
-        return object
+    if module in ("builtins", "__builtin__"):
+        if name == "object":
+            return object
+        return _SAFE_CONTAINERS.get(name)
     if (module, name) == ("_codecs", "encode"):
         return _latin1_encode
     return None
@@ -161,7 +203,8 @@ class _RestrictedUnpickler(pickle.Unpickler):
         if obj is None:
             raise UnsafePickleError(
                 f"{self._source}: refusing to load global '{module}.{name}': model pickles may "
-                "only hold NumPy arrays, chumpy Ch objects and scipy.sparse matrices")
+                "only hold NumPy arrays, chumpy Ch objects, scipy.sparse matrices and plain "
+                "containers")
         return obj
 
     def persistent_load(self, pid):

@@ -25,6 +25,9 @@ EXACT_LAM = 1e-6   # relative lam for exact maps: only decides what the pixels l
 # (per component), tau the rms umbrella Laplacian of the body; fitted to the best lam of a grid
 # (quarter decades) over Gaussian noise of 0.5-20 mm at 128, 256 and 512 on the synthetic body
 NOISE_GAIN = 4.2
+# Without a rest mesh: the body's rms umbrella Laplacian per unit of probed edge length
+# (TriangleProbe), as measured on the synthetic body: 0.17-0.25 at 256, 0.20-0.28 at 512
+NOMINAL_LAPLACIAN_PER_EDGE = 0.2
 
 
 def _per_vertex_mean(values_vt: np.ndarray, vt_to_v: np.ndarray, num_vertices: int):
@@ -67,46 +70,108 @@ def resample_densebody(maps: np.ndarray, mask: np.ndarray, texcoords: np.ndarray
     return _per_vertex_mean(total / np.maximum(count, 1)[None, :, None], vt_to_v, num_vertices)
 
 
-def noise_projector(lookup: Lookup, max_faces: int = 800, per_face: int = 6):
-    """What measures a map's noise without fitting the mesh: inside one triangle the map of any
-    mesh is affine in the barycentric weights, so the part of a triangle's pixel values that no
-    affine function explains is noise alone.
+class TriangleProbe:
+    """What a map says about its own noise and size, without fitting the mesh.
 
-    Returns ``(Q, pixels, dof)``: Q (R, K) scipy CSR, the residual projections
-    ``I - B B^+`` (B the weights) of ``per_face`` pixels spread over the triangle (5 on small
-    maps), of up to ``max_faces`` triangles that have that many, over the image pixels
-    ``pixels`` (K,); ``|Q m|^2 / dof`` estimates the noise variance of each channel of m
-    (K, C), without bias for independent noise.
+    Inside one triangle the map of any mesh is affine in the barycentric weights. So for the
+    ``per_face`` pixels spread over each of up to ``max_faces`` triangles that have that many
+    (5 on small maps), with B (k, 3) their weights:
+
+    - the part of their values that no affine function explains, ``(I - B B^+) m``, is noise
+      alone: ``noise`` gives its per-component size, without bias for independent noise;
+    - the affine fit ``B^+ m`` gives the triangle's corners, so its edges: ``edge_scale`` gives
+      their rms length (less the known bias the noise adds). Local edge lengths barely move
+      with the pose (LBS), so the ratio of a map's edge scale to the rest mesh's is the map's
+      scale in the rest mesh's units, whatever units, offset or pose the map has.
+
+    ``q`` (R, K) and ``edges`` (3G, K) (rows: the three edges of each triangle, scaled by the
+    square root of ``edge_weight``) are scipy CSR over the image pixels ``pixels`` (K,);
+    ``faces`` (G,) the triangles used; ``dof`` the noise's degrees of freedom; ``edge_bias``
+    the sum of squares of ``edges``, the noise variance's share in the squared fitted edges.
     """
-    import scipy.sparse as sp
-    order = np.argsort(lookup.face, kind="stable")
-    _, start, count = np.unique(lookup.face[order], return_index=True, return_counts=True)
-    k = per_face if np.sum(count >= per_face) >= max_faces // 10 else 5   # small maps: 5
-    pick = np.flatnonzero(count >= k)
-    if not len(pick):
-        return None, np.zeros(0, np.int64), 0
-    pick = pick[np.unique(np.linspace(0, len(pick) - 1, min(max_faces, len(pick))).astype(int))]
-    spread = np.rint(np.linspace(0, 1, k)[None] * (count[pick, None] - 1)).astype(np.int64)
-    idx = order[start[pick, None] + spread]                                 # (G, k) pixels
-    b = lookup.bary[idx].astype(np.float64)                                  # (G, k, 3)
-    proj = np.eye(k) - b @ np.linalg.pinv(b)                                 # (G, k, k)
-    dof = int(np.sum(k - np.linalg.matrix_rank(b)))
-    rows = np.repeat(np.arange(idx.size).reshape(idx.shape), k, axis=1).ravel()
-    cols = np.repeat(idx[:, None, :], k, axis=1).ravel()
-    used, compact = np.unique(cols, return_inverse=True)
-    q = sp.csr_matrix((proj.ravel(), (rows, compact.reshape(-1))), shape=(idx.size, len(used)))
-    return q, lookup.pixel[used], dof
+
+    def __init__(self, lookup: Lookup, max_faces: int = 800, per_face: int = 6):
+        import scipy.sparse as sp
+        order = np.argsort(lookup.face, kind="stable")
+        faces, start, count = np.unique(lookup.face[order], return_index=True,
+                                        return_counts=True)
+        k = per_face if np.sum(count >= per_face) >= max_faces // 10 else 5   # small maps: 5
+        pick = np.flatnonzero(count >= k)
+        self.faces = np.zeros(0, np.int64)
+        self.q = None
+        self.pixels, self.dof = np.zeros(0, np.int64), 0
+        if not len(pick):
+            return
+        pick = pick[np.unique(np.linspace(0, len(pick) - 1, min(max_faces, len(pick))).astype(int))]
+        spread = np.rint(np.linspace(0, 1, k)[None] * (count[pick, None] - 1)).astype(np.int64)
+        idx = order[start[pick, None] + spread]                                 # (G, k) pixels
+        b = lookup.bary[idx].astype(np.float64)                                  # (G, k, 3)
+        pinv = np.linalg.pinv(b)                                                 # (G, 3, k)
+        proj = np.eye(k) - b @ pinv                                              # (G, k, k)
+        self.dof = int(np.sum(k - np.linalg.matrix_rank(b)))
+        used, compact = np.unique(idx, return_inverse=True)
+        compact = compact.reshape(idx.shape)
+        rows = np.repeat(np.arange(idx.size).reshape(idx.shape), k, axis=1).ravel()
+        cols = np.repeat(compact[:, None, :], k, axis=1).ravel()
+        self.q = sp.csr_matrix((proj.ravel(), (rows, cols)), shape=(idx.size, len(used)))
+        # Edges 1-0, 2-0, 2-1 of the fitted corners. Corners extrapolated from a few pixels
+        # amplify noise by b (the sum of squares of a triangle's edge operators): each
+        # triangle is weighted by 1 / b (inverse variance), those that amplify most (the worst
+        # quarter, or a rank-deficient B) left out.
+        diff = np.array([[-1.0, 1, 0], [-1, 0, 1], [0, -1, 1]])
+        edge_ops = np.einsum("ec,gck->gek", diff, pinv)                         # (G, 3, k)
+        gain = np.sum(edge_ops ** 2, axis=(1, 2))                                # (G,)
+        full = np.linalg.matrix_rank(b) == 3
+        keep = full & (gain <= np.quantile(gain[full], 0.75)) if full.any() else full
+        self.edge_weight = np.where(keep, 1.0 / np.where(keep, gain, 1.0), 0.0)   # (G,)
+        edge_ops = edge_ops * np.sqrt(self.edge_weight)[:, None, None]
+        rows = np.repeat(np.arange(3 * len(idx)), k)
+        cols = np.repeat(compact, 3, axis=0).ravel()
+        self.edges = sp.csr_matrix((edge_ops.ravel(), (rows, cols)),
+                                   shape=(3 * len(idx), len(used)))
+        self.edge_bias = float(np.sum(edge_ops ** 2))
+        self.faces = faces[pick]
+        self.pixels = lookup.pixel[used]
+
+    def noise(self, values, n, ch):
+        """Per-component noise (N,) of values (K, N*C) at ``pixels``."""
+        if self.q is None:
+            return np.zeros(n)
+        r = self.q @ values
+        return np.sqrt(np.einsum("rc,rc->c", r, r).reshape(n, ch).sum(axis=1) / (self.dof * ch))
+
+    def edge_scale(self, values, n, ch, noise):
+        """Weighted rms edge length (N,) of the probed triangles in values (K, N*C), the noise
+        (N,) taken out of it."""
+        if self.q is None or not self.edge_weight.any():
+            return np.ones(n)
+        e = self.edges @ values
+        sq = np.einsum("rc,rc->c", e, e).reshape(n, ch).sum(axis=1)
+        sq = sq - ch * np.asarray(noise) ** 2 * self.edge_bias
+        sq = np.maximum(sq, 1e-3 * np.abs(sq).max(initial=0) + 1e-300)
+        return np.sqrt(sq / (3 * self.edge_weight.sum()))
+
+    def rest_edge_scale(self, faces, rest):
+        """The same weighted rms edge length of the rest mesh (V, 3)."""
+        if self.q is None or not self.edge_weight.any():
+            return 1.0
+        corners = rest[np.asarray(faces)[self.faces]]                             # (G, 3, 3)
+        sq = np.sum((corners[:, [1, 2, 2]] - corners[:, [0, 0, 1]]) ** 2, axis=(1, 2))
+        return float(np.sqrt(np.sum(self.edge_weight * sq) / (3 * self.edge_weight.sum())))
 
 
 def _rms(vectors):
     return float(np.sqrt(np.mean(np.sum(vectors * vectors, axis=-1))))
 
 
-def lam_for_noise(noise, resampler) -> np.ndarray:
-    """The relative lam (N,) for maps of per-component noise ``noise`` (N,) (in the maps'
-    units), for the size and mesh of ``resampler``: ``EXACT_LAM`` when the noise is negligible,
-    else on a grid of quarter decades up to 100 (a few factorisations serve all maps)."""
-    lam = NOISE_GAIN * (np.asarray(noise) / resampler.laplacian_scale) ** 1.5
+def lam_for_noise(noise, laplacian_scale, resampler) -> np.ndarray:
+    """The relative lam (N,) for maps of per-component noise ``noise`` (N,) whose body has the
+    rms umbrella Laplacian ``laplacian_scale`` (N,), both in the maps' units (see
+    :meth:`LeastSquaresResampler.noise_and_laplacian_scale`), for the size and mesh of
+    ``resampler``: ``EXACT_LAM`` when the noise is negligible, else on a grid of quarter decades
+    up to 100 (a few factorisations serve all maps). Only the ratio of the two enters, so the
+    units of the maps do not."""
+    lam = NOISE_GAIN * (np.asarray(noise) / np.asarray(laplacian_scale)) ** 1.5
     lam /= resampler.data_scale
     grid = 10.0 ** (np.round(4 * np.log10(np.maximum(lam, 1e-30))) / 4)
     return np.where(lam < 3 * EXACT_LAM, EXACT_LAM, np.minimum(grid, 100.0))
@@ -256,14 +321,15 @@ class LeastSquaresResampler:
         self._system = system.tocsr()
         self.solve_system = spd_solver(system)
         self.rest = None
-        # the scale of the body's local shape, for lam_for_noise (from a fit of the first maps
-        # when there is no rest mesh)
-        self.laplacian_scale = None
+        # the body's rms umbrella Laplacian per unit of probed edge length, for lam_for_noise:
+        # of the rest mesh (any units and frame) when there is one
+        self.laplacian_per_edge = NOMINAL_LAPLACIAN_PER_EDGE
         self.lookup = lookup
-        self._noise = None
+        self._probe = None
         if rest_vertices is not None:
             self._prepare_rest(np.asarray(rest_vertices, np.float64), sp)
-            self.laplacian_scale = _rms(self.lap @ self.rest)
+            self.laplacian_per_edge = (_rms(self.lap @ self.rest)
+                                       / self.probe.rest_edge_scale(self.faces, self.rest))
 
     def _prepare_rest(self, rest, sp):
         nv, faces = self.num_vertices, self.faces
@@ -402,20 +468,27 @@ class LeastSquaresResampler:
         self._in_chunks(chunk, flat.shape[1], 8 * maps.shape[3])
         return out
 
+    @property
+    def probe(self) -> TriangleProbe:
+        if self._probe is None:
+            self._probe = TriangleProbe(self.lookup)
+        return self._probe
+
     def noise(self, maps) -> np.ndarray:
-        """The maps' noise (N,), per component, in their units: what no affine function explains
-        inside triangles (:func:`noise_projector`); no fit of the mesh needed."""
-        if self._noise is None:
-            self._noise = noise_projector(self.lookup)
-        if self.laplacian_scale is None:   # no rest mesh: the first map's shape instead
-            self.laplacian_scale = _rms(self.lap @ self.solve(maps[:1])[:, 0])
-        q, pixels, dof = self._noise
+        """The maps' noise (N,), per component, in their units (see :class:`TriangleProbe`)."""
+        return self.noise_and_laplacian_scale(maps)[0]
+
+    def noise_and_laplacian_scale(self, maps):
+        """Per map, (noise (N,), the body's rms umbrella Laplacian (N,)), both in the maps'
+        units: the Laplacian is the rest mesh's, scaled by the map's probed edge lengths over
+        the rest mesh's, so maps in metres, millimetres or image pixels, posed any way, get the
+        same ratio of the two."""
+        probe = self.probe
         n, ch = maps.shape[0], maps.shape[3]
-        if q is None:
-            return np.zeros(n)
-        values, rows = self._values_at(maps, pixels)
-        r = q @ values[rows].astype(np.float64)
-        return np.sqrt(np.einsum("rc,rc->c", r, r).reshape(n, ch).sum(axis=1) / (dof * ch))
+        values, rows = self._values_at(maps, probe.pixels)
+        values = values[rows].astype(np.float64)
+        noise = probe.noise(values, n, ch)
+        return noise, self.laplacian_per_edge * probe.edge_scale(values, n, ch, noise)
 
     def solve(self, maps) -> np.ndarray:
         """The least-squares vertices (V, N, C) of maps (N, S, S, C), before any refinement."""

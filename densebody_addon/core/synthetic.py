@@ -517,7 +517,11 @@ def make_body(seed: int = 0, resolution: float = 1.0, uv_gap: float = 0.004) -> 
 
 
 def write_basic_model_pkl(body: SyntheticBody, path) -> None:
-    """``basicModel_*_lbs_10_207_0_v1.0.0.pkl`` layout: chumpy shapedirs, csc regressors."""
+    """``basicModel_*_lbs_10_207_0_v1.0.0.pkl`` layout: chumpy shapedirs, csc regressors.
+
+    Objects carry their writers' whole state (chumpy's ``__getstate__``, old scipy's
+    ``__dict__``), so the file names ``__builtin__.set`` as the licensed ones do.
+    """
     j_reg = pickles.SparseMatrix.from_dense(body.J_regressor)
     data = {
         "J_regressor_prior": j_reg, "f": body.faces.astype(np.uint32),
@@ -526,7 +530,7 @@ def write_basic_model_pkl(body: SyntheticBody, path) -> None:
         "vert_sym_idxs": body.vert_sym_idxs,
         "pose_training_info": {"sigma_deg": 0, "pose_prior_weight": 0},
         "bs_style": "lbs", "v_template": body.v_template,
-        "shapedirs": pickles.ChumpyArray(body.shapedirs), "bs_type": "lrotmin",
+        "shapedirs": pickles.ChumpyArray(body.shapedirs, dirty=True), "bs_type": "lrotmin",
     }
     pickles.dump_py2(data, path)
 
@@ -537,9 +541,10 @@ def write_hmr_pkl(body: SyntheticBody, path) -> None:
     data = {
         "J_regressor": pickles.SparseMatrix.from_dense(body.J_regressor),
         "cocoplus_regressor": pickles.SparseMatrix.from_dense(body.cocoplus_regressor),
-        "weights": ch(body.weights), "posedirs": ch(body.posedirs), "f": body.faces.astype(np.int32),
-        "kintree_table": body.kintree_table, "J": ch(body.joints),
-        "v_template": ch(body.v_template), "shapedirs": ch(body.shapedirs),
+        "weights": ch(body.weights), "posedirs": ch(body.posedirs, dirty=True),
+        "f": body.faces.astype(np.int32), "kintree_table": body.kintree_table,
+        "J": ch(body.joints, dirty=True), "v_template": ch(body.v_template),
+        "shapedirs": ch(body.shapedirs),
         "bs_style": "lbs", "bs_type": "lrotmin",
     }
     pickles.dump_py2(data, path)

@@ -12,6 +12,12 @@ Conventions (version 1, used everywhere in this project)
   are). A texcoord maps to continuous pixel coordinates
   ``col = u * W - 0.5``, ``row = (1 - v) * H - 0.5``: pixel ``(r, c)`` has its centre at
   ``u = (c + 0.5) / W``, ``v = 1 - (r + 0.5) / H`` (Blender's bake uses the same centres).
+- **rest_vertices** (template version 2) are in the SMPL model's frame and units (metres,
+  y up) when the template was built with a model file (``meta["rest_frame"] == "model"``: the
+  mesh's vertices through its similarity fit to ``v_template``), else in the mesh file's own
+  frame (``"mesh file"``; an FBX's centimetres, z up). Version-1 files kept the mesh file's
+  frame always; they load as ``"mesh file"``. Nothing in this project depends on the rest
+  mesh's units or orientation (the resample measures the body's scale from the maps).
 - **DenseBody** (Lotayou's densebody_pytorch) instead indexes ``(1 - v) * (H - 1)`` and
   ``u * (W - 1)``, i.e. the corners of the unit square fall on pixel *centres*. To compare:
   ``row_densebody = ((row + 0.5) / H) * (H - 1)`` and the same for columns;
@@ -32,7 +38,8 @@ from .raster import rasterize
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
            "fit_similarity", "uv_to_pixel", "file_sha256", "triangle_areas"]
 
-CONVENTION_VERSION = 1
+CONVENTION_VERSION = 1   # texcoords, UV-vertex order, pixel centres
+TEMPLATE_VERSION = 2     # 2: rest_vertices in the model's frame when built with a model
 
 
 class TemplateError(ValueError):
@@ -124,7 +131,7 @@ class UVTemplate:
     num_vertices: int
     meta: dict = field(default_factory=dict)
     lookups: dict = field(default_factory=dict)   # size -> posmap.Lookup
-    rest_vertices: np.ndarray = None   # (V, 3) rest mesh, any units (optional; helps lsq)
+    rest_vertices: np.ndarray = None   # (V, 3) rest mesh (optional; helps lsq); meta rest_frame
     _resamplers: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -170,7 +177,8 @@ class UVTemplate:
                       {k: v for k, v in self.meta.items() if k != "path"},
                       num_vertices=self.num_vertices, num_uv_vertices=len(self.texcoords),
                       num_faces=len(self.faces), lookup_sizes=sorted(self.lookups),
-                      convention_version=CONVENTION_VERSION)))}
+                      convention_version=CONVENTION_VERSION,
+                      template_version=TEMPLATE_VERSION)))}
         for size, table in self.lookups.items():
             for key, value in table.to_arrays().items():
                 arrays[f"lookup{size}_{key}"] = value
@@ -206,6 +214,8 @@ class UVTemplate:
                        int(meta["num_vertices"]), meta, lookups,
                        data["rest_vertices"] if "rest_vertices" in data.files else None)
             tpl.meta["path"] = path
+            if tpl.meta.get("template_version", 1) < 2 and tpl.rest_vertices is not None:
+                tpl.meta["rest_frame"] = "mesh file"
             return tpl
 
     # ---- lookup tables and maps -------------------------------------------------------
@@ -268,7 +278,7 @@ class UVTemplate:
         ``lam`` (lsq): weight of the smoothness term (relative, see
         :class:`resample.LeastSquaresResampler`). By default it is chosen per map from the map's
         noise (what no affine function explains inside triangles, see
-        :func:`resample.noise_projector`): exact maps (float, 16-bit) keep 1e-6 and come back
+        :class:`resample.TriangleProbe`): exact maps (float, 16-bit) keep 1e-6 and come back
         exact where the pixels determine a vertex; noisy ones (8-bit, or a network's
         predictions) get the smoothing that measured best for that noise (see
         :func:`resample.lam_for_noise`). ``iterations`` (lsq): rounds that carry the rest
@@ -299,7 +309,7 @@ class UVTemplate:
         """lsq with each map's lam set by its measured noise (one solve per map)."""
         from . import resample as rs
         exact = self._least_squares(size, rs.EXACT_LAM)
-        lams = rs.lam_for_noise(exact.noise(m), exact)
+        lams = rs.lam_for_noise(*exact.noise_and_laplacian_scale(m), exact)
         level = np.log10(lams)
         if lams.min() > rs.EXACT_LAM and np.ptp(level) <= 0.5:
             # maps alike (two neighbouring levels of the grid): one lam, one solve of the batch

@@ -137,6 +137,28 @@ def test_template_file_round_trip_and_metadata(small_fbx, tmp_path):
         assert "v_to_vt_offsets" in data.files
 
 
+def test_fbx_template_keeps_its_rest_mesh_in_the_model_frame(small_fbx, small_body, tmp_path):
+    """The FBX holds centimetres, z up; the template's rest mesh is the model's metres, y up."""
+    mesh = importer.import_mesh(small_fbx[0])
+    assert np.ptp(mesh.vertices[:, 2]) > 50 * np.ptp(small_body.v_template[:, 1]) / 1.01
+    tpl, _ = template.template_from_file(*small_fbx)
+    np.testing.assert_allclose(tpl.rest_vertices, small_body.v_template, atol=1e-5)
+    tpl.save(tmp_path / "t.npz")
+    back = uvmap.UVTemplate.load(tmp_path / "t.npz")
+    assert back.meta["rest_frame"] == "model" and back.meta["template_version"] == 2
+    # a version-1 file (rest mesh in the FBX's frame) still loads, and says so
+    with np.load(tmp_path / "t.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["template_version"], meta["rest_frame"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    arrays["rest_vertices"] = mesh.vertices.astype(np.float32)
+    np.savez(tmp_path / "v1.npz", **arrays)
+    old = uvmap.UVTemplate.load(tmp_path / "v1.npz")
+    assert old.meta["rest_frame"] == "mesh file"
+    np.testing.assert_array_equal(old.rest_vertices, mesh.vertices.astype(np.float32))
+
+
 def test_shuffled_vertex_order_is_caught(small_body, small_fbx, tmp_path):
     bad = tmp_path / "shuffled.fbx"
     scene.write_synthetic_fbx(permuted_body(small_body), bad)

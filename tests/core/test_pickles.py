@@ -104,3 +104,102 @@ def test_official_layouts_load_without_chumpy_or_scipy(model_files):
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+# ---- the official files' object state, written without the project's writer ----------------
+from tests.core import pickle_fixtures as fx  # noqa: E402
+
+
+def _official_layout(body, dirty_first):
+    """A basicModel/HMR-like dict: chumpy Ch with chumpy's full state, old-scipy csc."""
+    ch = lambda a, dirty: fx.Py2Object("chumpy.ch", "Ch", fx.chumpy_state(a, dirty))  # noqa
+    csc = lambda a: fx.Py2Object("scipy.sparse.csc", "csc_matrix", fx.csc_state(a))  # noqa
+    return {"v_template": ch(body.v_template, dirty_first), "shapedirs": ch(body.shapedirs, False),
+            "posedirs": body.posedirs, "weights": ch(body.weights, not dirty_first),
+            "J_regressor": csc(body.J_regressor), "cocoplus_regressor": csc(body.cocoplus_regressor),
+            "kintree_table": body.kintree_table, "f": body.faces.astype(np.uint32),
+            "J": ch(body.joints, True), "bs_style": "lbs", "bs_type": "lrotmin",
+            "pose_training_info": {"sigma_deg": 0, "pose_prior_weight": 0}}
+
+
+@pytest.mark.parametrize("writer", ["py2_protocol0", "py3_protocol2", "dump_py2"])
+def test_official_object_state_loads_to_the_same_arrays(small_body, tmp_path, writer):
+    layout = _official_layout(small_body, dirty_first=writer != "py3_protocol2")
+    path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
+    if writer == "dump_py2":   # the project's writer must produce the same full state
+        body = small_body
+        data = {**layout, "v_template": pickles.ChumpyArray(body.v_template, dirty=True),
+                "shapedirs": pickles.ChumpyArray(body.shapedirs),
+                "weights": pickles.ChumpyArray(body.weights),
+                "J": pickles.ChumpyArray(body.joints, dirty=True),
+                "J_regressor": pickles.SparseMatrix.from_dense(body.J_regressor),
+                "cocoplus_regressor": pickles.SparseMatrix.from_dense(body.cocoplus_regressor)}
+        pickles.dump_py2(data, path)
+    else:
+        path.write_bytes(getattr(fx, writer)(layout))
+    raw = path.read_bytes()
+    if writer == "py2_protocol0":
+        assert raw[:1] != b"\x80" and b"copy_reg\n_reconstructor" in raw
+    else:
+        assert raw[:2] == b"\x80\x02"
+    assert b"__builtin__\nset" in raw   # every official file names it
+    model = smpl.load_model(path)
+    np.testing.assert_array_equal(model.v_template, small_body.v_template)
+    np.testing.assert_array_equal(model.shapedirs, small_body.shapedirs)
+    np.testing.assert_array_equal(model.weights, small_body.weights)
+    np.testing.assert_array_equal(model.J_regressor, small_body.J_regressor)
+    np.testing.assert_array_equal(model.regressors["cocoplus"], small_body.cocoplus_regressor)
+    np.testing.assert_array_equal(model.faces, small_body.faces)
+
+
+def test_dump_py2_writes_chumpys_full_state(tmp_path):
+    """What the synthetic files hold is chumpy's and old scipy's whole state, not just 'x'."""
+    path = tmp_path / "x.pkl"
+    pickles.dump_py2({"a": pickles.ChumpyArray(np.ones(3), dirty=True),
+                      "b": pickles.ChumpyArray(np.zeros(2)),
+                      "s": pickles.SparseMatrix.from_dense(np.eye(2))}, path)
+
+    class Names(pickle.Unpickler):   # the real classes' state, read back as dicts
+        def find_class(self, module, name):
+            if module in ("chumpy.ch", "scipy.sparse.csc"):
+                return type(name, (), {"__setstate__": lambda self, st: setattr(self, "st", st)})
+            return super().find_class(module, name)
+
+    with open(path, "rb") as fh:
+        back = Names(fh, encoding="latin1").load()
+    assert set(back["a"].st) == {"x", "_dirty_vars", "_itr", "_make_dense", "_make_sparse",
+                                 "_depends_on_deps"}
+    assert back["a"].st["_dirty_vars"] == {"x"} and back["b"].st["_dirty_vars"] == set()
+    assert back["a"].st["_itr"] is None and back["a"].st["_make_dense"] is False
+    assert set(back["s"].st) >= {"_shape", "maxprint", "format", "data", "indices", "indptr"}
+
+
+def test_a_set_of_other_items_loads_but_nothing_in_it_runs(tmp_path):
+    marker = tmp_path / "pwned"
+    odd = {"_dirty_vars": {("x", 1), 2.5, None, frozenset({"y"})}, "x": np.ones(2)}
+    path = tmp_path / "odd.pkl"
+    path.write_bytes(fx.py2_protocol0({"v": fx.Py2Object("chumpy.ch", "Ch", odd)}))
+    assert np.array_equal(pickles.load(path)["v"], np.ones(2))
+    # a set whose item would run code: refused when the item's global is met, before any call
+    evil = pickle.dumps({"s": {_Evil(os.system, f"touch {marker}")}}, protocol=2)
+    with pytest.raises(pickles.UnsafePickleError, match="refusing to load global"):
+        pickles.loads(evil, "evil.pkl")
+    # set() called on something that is not a list of items
+    for payload in (b"c__builtin__\nset\n(c__builtin__\nobject\ntR.",
+                    b"cbuiltins\nfrozenset\n(S'abc'\ntR."):
+        with pytest.raises(pickles.UnsafePickleError, match="only a list or tuple"):
+            pickles.loads(payload, "odd.pkl")
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("module, name", [
+    ("builtins", "getattr"), ("__builtin__", "open"), ("builtins", "eval"), ("shutil", "rmtree"),
+    ("numpy", "save"), ("numpy", "load"), ("collections", "OrderedDict"), ("copy_reg", "add_extension"),
+    ("__builtin__", "set_trace"), ("posix", "system"), ("numpy.core.multiarray", "fromfile"),
+])
+def test_unlisted_globals_are_refused_naming_file_and_global(tmp_path, module, name):
+    path = tmp_path / "m.pkl"
+    path.write_bytes(f"c{module}\n{name}\n(tR.".encode())
+    with pytest.raises(smpl.ModelFileError) as err:
+        smpl.load_model(path)
+    assert f"{path}: refusing to load global '{module}.{name}'" in str(err.value)

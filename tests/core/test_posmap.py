@@ -255,16 +255,59 @@ def test_noise_is_measured_and_sets_the_smoothing(small_body, small_model, rng):
         noisy = maps + sigma * noise
         measured = exact.noise(noisy)
         np.testing.assert_allclose(measured, sigma, rtol=0.1)
-        lams.append(rs.lam_for_noise(measured, exact))
+        lams.append(rs.lam_for_noise(*exact.noise_and_laplacian_scale(noisy), exact))
         auto = np.linalg.norm(t.resample(noisy, size) - verts, axis=2).mean()
         plain = np.linalg.norm(t.resample(noisy, size, lam=1e-6) - verts, axis=2).mean()
         assert auto < gain * plain, (sigma, auto, plain)
     assert np.all(lams[0] > rs.EXACT_LAM) and np.all(lams[1] > lams[0])
-    none = exact.noise(maps)
-    assert np.all(rs.lam_for_noise(none, exact) == rs.EXACT_LAM)
+    assert np.all(rs.lam_for_noise(*exact.noise_and_laplacian_scale(maps), exact)
+                  == rs.EXACT_LAM)
     # one batch of exact and noisy maps: each map as if it came alone with its own lam
     mixed = np.concatenate([maps[:2], maps[2:] + 0.01 * noise[2:]])
     out = t.resample(mixed, size)
     np.testing.assert_allclose(out[:2], t.resample(maps[:2], size, lam=1e-6), atol=1e-6)
     np.testing.assert_allclose(out[2], t.resample(mixed[2], size, lam=float(lams[1][2])),
                                atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def units_case(full_body):
+    """8 posed, shaped bodies of the full-size synthetic body, their maps at 256 with 5 mm of
+    Gaussian noise (the table of the real-inputs issue)."""
+    rng = np.random.default_rng(5)
+    model = full_body.model()
+    verts = model.forward(rng.normal(size=(8, 72)) * 0.3,
+                          rng.normal(size=(8, 10)) * 0.5).vertices.astype(np.float64)
+    lookup = posmap.rasterized_lookup(full_body.texcoords, full_body.faces_vt, 256, 4, "extend")
+    return verts, lookup, rng.normal(size=(8, 256, 256, 3)).astype(np.float32)
+
+
+# the rest mesh as a version-1 FBX template kept it: centimetres, z up
+_FBX_FRAME = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]) * 100
+
+
+@pytest.mark.parametrize("rest", ["model", "fbx", "none"])
+def test_noisy_resample_does_not_depend_on_units(full_body, units_case, rest):
+    verts, lookup, noise = units_case
+    rest_vertices = {"model": full_body.v_template, "fbx": full_body.v_template @ _FBX_FRAME.T,
+                     "none": None}[rest]
+    t = uvmap.UVTemplate(full_body.texcoords, full_body.faces_vt, full_body.faces,
+                         full_body.vt_to_v, len(full_body.v_template), rest_vertices=rest_vertices)
+    t.add_lookup(lookup)
+    metres = np.ascontiguousarray(t.position_map(verts, 256)) + 0.005 * noise
+    offset = np.array([128.0, 90.0, 40.0])
+    units = {"m": (1.0, 0.0), "cm": (100.0, 0.0), "mm": (1000.0, 0.0),
+             "px": (180.0, offset)}      # image pixels, as --align image makes them
+    errors = {}
+    for name, (scale, shift) in units.items():
+        out = (t.resample((metres * scale + shift).astype(np.float32), 256) - shift) / scale
+        errors[name] = np.linalg.norm(out - verts, axis=2).mean()
+    box = (verts.min(axis=(0, 1)) - 0.1, verts.max(axis=(0, 1)) + 0.1)   # per axis, decoded
+    enc = posmap.encode(metres, t.mask(256), verts, "range", box)
+    errors["box"] = np.linalg.norm(t.resample(enc, 256) - verts, axis=2).mean()
+    values = np.array(list(errors.values()))
+    assert values.max() < 1.1 * values.min(), errors
+    if rest != "none":   # the rest mesh's local shape: about 2.6 mm for 5 mm of noise
+        assert values.max() < 0.0029, errors
+    else:
+        assert values.max() < 0.005, errors
