@@ -141,3 +141,65 @@ def load_position_map(path, mask: np.ndarray, rgb: np.ndarray = None):
     rgb = load_image(path) if rgb is None else rgb
     return EncodedMaps(rgb[None], np.array([info["offset"]]), np.array([info["scale"]]),
                        info["encoding"], mask, info.get("bits"))
+
+
+class MapWriter:
+    """Writes many maps of one size and format fast: one Blender image and one set of scene
+    settings for all of them (``save_image`` makes and removes an image per file).
+
+    ``write(path, buffer)``: Blender's pixel buffer (S * S, 4) float32, row 0 at the bottom
+    (``core.dataset.FrameMaps``); for ``.npy`` an (S, S, 3) array, row 0 at the top. PNG values
+    in [0, 1] (8-bit ones are rounded to the nearest level, as Blender stores floats in a byte
+    image), EXR and ``.npy`` float32. Each file goes to a temporary name in its folder first,
+    then is renamed.
+    """
+
+    def __init__(self, size: int, fmt: str):
+        self.size, self.fmt = int(size), fmt
+        self._image = None
+        if fmt in ("png8", "png16", "exr"):
+            scene = bpy.context.scene
+            settings = scene.render.image_settings
+            settings.file_format = "PNG" if fmt.startswith("png") else "OPEN_EXR"
+            settings.color_mode = "RGB"
+            settings.color_depth = {"png8": "8", "png16": "16", "exr": "32"}[fmt]
+            if fmt == "exr":
+                settings.exr_codec = "ZIP"
+            if hasattr(settings, "color_management"):
+                settings.color_management = "FOLLOW_SCENE"
+            scene.view_settings.view_transform = "Standard"
+            scene.view_settings.look = "None"
+            scene.view_settings.exposure = 0.0
+            scene.view_settings.gamma = 1.0
+            scene.display_settings.display_device = "sRGB"
+            self._scene = scene
+            self._image = bpy.data.images.new("densebody_map_writer", self.size, self.size,
+                                              alpha=False, float_buffer=fmt != "png8")
+            self._image.colorspace_settings.name = "Non-Color"
+
+    def write(self, path, buffer) -> None:
+        from ..core.files import temporary_name
+        path = os.fspath(path)
+        head, tail = os.path.split(path)
+        if head:
+            os.makedirs(head, exist_ok=True)
+        ext = os.path.splitext(tail)[1] or ".png"
+        tmp = temporary_name(path) + (ext if self.fmt != "npy" else ".npy")
+        if self.fmt == "npy":
+            np.save(tmp, np.asarray(buffer, np.float32))
+        else:
+            self._image.pixels.foreach_set(np.ascontiguousarray(buffer, np.float32).reshape(-1))
+            if self.fmt == "png8":
+                # the image's own save: the same bytes as save_render here, 1 ms sooner (no
+                # scene colour management pass)
+                self._image.filepath_raw = tmp
+                self._image.file_format = "PNG"
+                self._image.save()
+            else:
+                self._image.save_render(tmp, scene=self._scene)
+        os.replace(tmp, path)
+
+    def close(self):
+        if self._image is not None:
+            bpy.data.images.remove(self._image)
+            self._image = None

@@ -555,3 +555,70 @@ def write_smplx_npz(body: SyntheticBody, path) -> None:
     np.savez(path, v_template=body.v_template, shapedirs=body.shapedirs,
              posedirs=body.posedirs, J_regressor=body.J_regressor, weights=body.weights,
              kintree_table=body.kintree_table, f=body.faces.astype(np.int32), J=body.joints)
+
+
+ACTIONS = ("Directions", "Discussion", "Eating", "Greeting", "Phoning", "Posing", "Purchases",
+           "Sitting", "SittingDown", "Smoking", "TakingPhoto", "Waiting", "Walking", "WalkDog",
+           "WalkTogether")
+CAMERAS = ("54138969", "55011271", "58860488", "60457274")
+
+
+def make_annot(model, frames: int = 300, seed: int = 0, image_size: int = 1000,
+               focal: float = 1145.0) -> dict:
+    """A Human3.6M-style annotation (HMR's annot.h5 keys) of ``model`` posed and shaped.
+
+    Plausible poses (joint rotations of a few tens of degrees, any heading about the camera's
+    vertical axis), shapes of N(0, 0.7); the body stands 4.5-5.5 m in front of a pinhole
+    camera of ``focal`` px at the centre of a square ``image_size`` frame (camera frame: y down,
+    z forward, as Human3.6M's). ``gt3d`` are the 14 LSP joints in that frame (metres),
+    ``gt2d`` their projections (pixels, y down) with confidence 1, ``smpl_joint`` the 24
+    kinematic joints. Image names as HMR's Human3.6M files: ``S9_Walking_1.54138969_000001.jpg``.
+    """
+    rng = np.random.default_rng(seed)
+    pose = rng.normal(size=(frames, 72)) * 0.18
+    pose[:, 3:] *= np.where(np.arange(3, 72) < 9 * 3, 1.5, 1.0)   # hips move most
+    heading = rng.uniform(-np.pi, np.pi, frames)
+    # camera frame: y down, so the upright body is turned by pi about x, then about y
+    flip = np.array([[0.0, 1, 0, 0]])                     # pi about x, as (w, x, y, z)
+    turn = np.stack([np.cos(heading / 2), 0 * heading, np.sin(heading / 2), 0 * heading], 1)
+    glob = _quat_mul(_quat_mul(np.repeat(flip, frames, 0), turn), _quat(pose[:, :3]))
+    pose[:, :3] = _quat_axis_angle(glob)
+    shape = rng.normal(size=(frames, 10)) * 0.7
+    trans = np.stack([rng.uniform(-0.4, 0.4, frames), rng.uniform(-0.2, 0.2, frames),
+                      rng.uniform(4.5, 5.5, frames)], axis=1)
+    out = model.forward(pose, shape, trans, dtype=np.float64)
+    lsp = model.regress(out.vertices, "lsp")
+    c = image_size / 2.0
+    uv = focal * lsp[:, :, :2] / lsp[:, :, 2:3] + c
+    gt2d = np.concatenate([uv, np.ones((frames, 14, 1))], axis=2)
+    names = []
+    for k in range(frames):
+        subject = (1, 5, 6, 7, 8, 9, 11)[k * 7 // frames]
+        names.append(f"S{subject}_{ACTIONS[k % len(ACTIONS)]}_{1 + (k // 15) % 2}."
+                     f"{CAMERAS[k % 4]}_{k + 1:06d}.jpg")
+    return {"center": 0.5 * (uv.min(axis=1) + uv.max(axis=1)), "gt2d": gt2d.reshape(frames, 42),
+            "gt3d": lsp.reshape(frames, 42), "height": np.full(frames, image_size, np.int64),
+            "width": np.full(frames, image_size, np.int64), "imagename": names,
+            "pose": pose, "shape": shape, "smpl_joint": out.joints}
+
+
+def _quat(axis_angle):
+    angle = np.linalg.norm(axis_angle, axis=1, keepdims=True)
+    axis = axis_angle / np.maximum(angle, 1e-12)
+    return np.concatenate([np.cos(angle / 2), np.sin(angle / 2) * axis], axis=1)
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a.T
+    w2, x2, y2, z2 = b.T
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2],
+                    axis=1)
+
+
+def _quat_axis_angle(q):
+    """(N, 4) unit quaternions -> (N, 3) axis-angle, stable at every angle."""
+    v = q[:, 1:]
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    angle = 2 * np.arctan2(norm, q[:, :1])
+    return v / np.maximum(norm, 1e-12) * angle

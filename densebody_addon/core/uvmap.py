@@ -182,10 +182,8 @@ class UVTemplate:
         for size, table in self.lookups.items():
             for key, value in table.to_arrays().items():
                 arrays[f"lookup{size}_{key}"] = value
-        path = os.fspath(path)
-        tmp = path + ".part.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
+        from .files import save_npz
+        save_npz(path, arrays)   # the same bytes for the same template
 
     @classmethod
     def load(cls, path) -> "UVTemplate":
