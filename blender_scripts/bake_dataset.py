@@ -387,12 +387,13 @@ def _worker_command(out, shard, index, count):
     return [sys.executable, SCRIPT, *tail]
 
 
-def _run(args, log):
+def _run(args):
     from densebody_addon.core import dataset
-    annot, model, template, options = _load_inputs(args)
     shard = _shard(args)
+    annot, model, template, options = _load_inputs(args)   # exits 2 before OUT is made
     out = args.out
     os.makedirs(out, exist_ok=True)
+    log = _Log(out, args.quiet)
     lock = dataset.JobLock(out, *shard)
     try:
         lock.acquire()
@@ -528,8 +529,7 @@ def main(argv=None):
         args = _demo_main(args, argv)
     if args.out is None:
         fail("--out is required (see --help)")
-    os.makedirs(args.out, exist_ok=True)
-    _run(args, _Log(args.out, args.quiet))
+    _run(args)
     return 0
 
 
