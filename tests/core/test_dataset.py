@@ -16,55 +16,7 @@ from densebody_addon.core import align, annot, dataset, posmap, smpl, synthetic,
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-SCRIPT = os.path.join(ROOT, "blender_scripts", "bake_dataset.py")
-NAN_ROWS = (5, 77)
-
-
-@pytest.fixture(scope="session")
-def job_inputs(small_body, tmp_path_factory):
-    """HMR-layout model, a template with lookups at 64 and 96, an annot.h5 of 300 rows (two
-    with NaN), written as the real files are."""
-    d = tmp_path_factory.mktemp("job_inputs")
-    model_path = d / "neutral_smpl_with_cocoplus_reg.pkl"
-    synthetic.write_hmr_pkl(small_body, model_path)
-    t = uvmap.UVTemplate(small_body.texcoords, small_body.faces_vt, small_body.faces,
-                         small_body.vt_to_v, len(small_body.v_template),
-                         rest_vertices=small_body.v_template)
-    for size in (64, 96):
-        t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, size, 4, "extend"))
-    t.save(d / "uv_template.npz")
-    data = synthetic.make_annot(small_body.model(), 300, seed=2)
-    for r in NAN_ROWS:
-        data["pose"][r, 7] = np.nan
-    annot.write_annot(d / "annot.h5", data)
-    return {"model": model_path, "template": d / "uv_template.npz", "annot": d / "annot.h5",
-            "data": data, "dir": d}
-
-
-def run_job(*args, timeout=300, env=None):
-    env = dict(os.environ if env is None else env, PYTHONPATH=ROOT)
-    return subprocess.run([sys.executable, SCRIPT, *map(str, args)], capture_output=True,
-                          text=True, cwd=ROOT, timeout=timeout, env=env)
-
-
-def job_args(inputs, out, *extra):
-    return ["--annot", inputs["annot"], "--smpl", inputs["model"], "--template",
-            inputs["template"], "--out", out, "--format", "npy", "--size", "64", "--quiet",
-            *extra]
-
-
-def tree_digest(out):
-    """sha256 of every file in OUT but the logs, by relative path."""
-    digests = {}
-    for root, _, files in os.walk(out):
-        for name in files:
-            if name.endswith(".log"):
-                continue
-            path = os.path.join(root, name)
-            with open(path, "rb") as fh:
-                digests[os.path.relpath(path, out)] = hashlib.sha256(fh.read()).hexdigest()
-    return digests
+from tests.dataset_helpers import NAN_ROWS, ROOT, SCRIPT, job_args, run_job, tree_digest  # noqa: E402,F401
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,136 @@
+"""The dataset job with Blender: PNG / EXR files, Cycles as the engine, the FBX route, Debian's
+Blender 3.4.1 as the binary."""
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from densebody_addon.core import align, dataset
+from tests.dataset_helpers import ROOT, SCRIPT, job_args, run_job
+from tests.png_reader import read_png
+
+from .conftest import BLENDER
+
+
+def _reference_maps(inputs, model, template, rows, size):
+    """Maps of the rows' bodies aligned by DenseBody's formula, from the template's lookup."""
+    data = inputs["data"]
+    verts = model.forward(data["pose"][rows], data["shape"][rows], dtype=np.float64).vertices
+    joints = model.regress(verts, "lsp")
+    gt2d = data["gt2d"].reshape(-1, 14, 3)[rows, :, :2] * [1, -1] + [0, 1000]
+    gt3d = data["gt3d"].reshape(-1, 14, 3)[rows] * [1, -1, -1]
+    rot, s, t, c, _ = align.align_to_image(joints, gt3d, gt2d)
+    aligned = align.apply_alignment(verts, rot, s, t, c, dtype=np.float64)
+    return aligned, np.ascontiguousarray(template.position_map(aligned, size))
+
+
+def _job(inputs, out, *extra):
+    # argparse keeps the last of a repeated option: the extras override these defaults
+    res = run_job(*job_args(inputs, out, "--format", "png8", "--limit", "70", *extra))
+    assert res.returncode == 0, res.stderr[-3000:]
+    return dataset.load_dataset(out)
+
+
+def test_png8_maps_hold_the_aligned_bodies(job_inputs, small_model, tmp_path):
+    """Read with a PNG reader that is not Blender's: row 0 of the file is row 0 of the map,
+    x, y, z in R, G, B, each the bbox-encoded value rounded to 8 bits."""
+    data = _job(job_inputs, tmp_path / "out", "--workers", "2")
+    t = data["template"]
+    mask = t.mask(64)
+    rows = [0, 3, 60]
+    aligned, maps = _reference_maps(job_inputs, small_model, t, rows, 64)
+    for j, row in enumerate(rows):
+        k = list(data["imagename"]).index(job_inputs["data"]["imagename"][row])
+        pixels, depth = read_png(tmp_path / "out" / data["mapname"][k])
+        assert depth == 8 and pixels.shape == (64, 64, 3)
+        lo, hi = aligned[j].min(0), aligned[j].max(0)
+        np.testing.assert_allclose(data["map_offset"][k], lo, rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(data["map_scale"][k], hi - lo, rtol=1e-5, atol=1e-3)
+        want = np.rint((maps[j] - lo) / (hi - lo) * 255)
+        diff = np.abs(pixels.astype(float) - want)[mask]
+        assert diff.max() <= 1 and diff.mean() < 0.05, (diff.max(), diff.mean())
+        assert np.all(pixels[~mask] == 0)
+
+
+@pytest.mark.parametrize("fmt", ["png16", "exr"])
+def test_png16_and_exr_files(job_inputs, small_model, tmp_path, fmt):
+    from densebody_addon.blender import images
+    enc = ["--encoding", "float"] if fmt == "exr" else []
+    data = _job(job_inputs, tmp_path / "out", "--workers", "1", "--format", fmt, *enc)
+    t = data["template"]
+    mask = t.mask(64)
+    aligned, maps = _reference_maps(job_inputs, small_model, t, [1], 64)
+    path = tmp_path / "out" / data["mapname"][1]
+    if fmt == "png16":
+        pixels, depth = read_png(path)
+        assert depth == 16
+        got = dataset.decode_map(pixels / 65535.0, data["map_offset"][1], data["map_scale"][1])
+        tolerance = float(data["map_scale"][1].max()) / 65535
+    else:
+        got = images.load_image(path)
+        tolerance = 1e-3   # image pixels, float32
+    np.testing.assert_allclose(got[mask], maps[0][mask], atol=tolerance)
+
+
+def test_cycles_engine_agrees_with_the_lookup(job_inputs, tmp_path):
+    lookup = _job(job_inputs, tmp_path / "lookup", "--limit", "3", "--format", "exr",
+                  "--encoding", "float", "--workers", "0")
+    baked = _job(job_inputs, tmp_path / "cycles", "--limit", "3", "--format", "exr",
+                 "--encoding", "float", "--workers", "0", "--engine", "blender")
+    from densebody_addon.blender import images
+    mask = lookup["template"].mask(64)
+    for k in range(3):
+        a = images.load_image(tmp_path / "lookup" / lookup["mapname"][k])
+        b = images.load_image(tmp_path / "cycles" / baked["mapname"][k])
+        # image pixels (values ~ 300-700; Cycles samples ~0.002 map pixels off the centres,
+        # and a map pixel spans ~15 image pixels here)
+        diff = np.abs(a - b)[mask]
+        assert diff.max() < 0.1 and diff.mean() < 0.01, (diff.max(), diff.mean())
+        assert a[mask][:, :2].min() > 100          # x, y: the body in the frame, not zeros
+
+
+def test_densebody_layout_is_what_its_loader_reads(job_inputs, small_model, tmp_path):
+    """Maps at imagename itself (.jpg: cv2.imread goes by content, so PNG bytes there stay
+    lossless), x, y, z stored as OpenCV's B, G, R, truncated as uint8(map * 255)."""
+    data = _job(job_inputs, tmp_path / "out", "--layout", "densebody", "--workers", "1")
+    t = data["template"]
+    mask = t.mask(64)
+    name = job_inputs["data"]["imagename"][2]
+    assert data["mapname"][2] == os.path.join("maps", name) and name.endswith(".jpg")
+    pixels, _ = read_png(tmp_path / "out" / "maps" / name)
+    bgr = pixels[:, :, ::-1]             # what cv2.imread returns: B, G, R = x, y, z
+    aligned, maps = _reference_maps(job_inputs, small_model, t, [2], 64)
+    lo, hi = aligned[0].min(0), aligned[0].max(0)
+    want = np.floor((maps[0] - lo) / (hi - lo) * 255 + 1e-4)
+    diff = np.abs(bgr.astype(float) - want)[mask]
+    assert diff.max() <= 1 and np.mean(diff == 0) > 0.98
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None, reason="Debian's blender is not installed")
+def test_demo_under_debian_blender_equals_the_bpy_module(tmp_path):
+    """`blender -b -P bake_dataset.py -- --demo OUT --limit 20` (Blender 3.4.1, its workers
+    Blenders too) against the bpy module's run of the same command."""
+    outs = {}
+    for how in ("module", "binary"):
+        out = tmp_path / how
+        if how == "module":
+            res = run_job("--demo", out, "--limit", 20, "--quiet", timeout=900)
+        else:
+            res = subprocess.run([BLENDER, "-b", "--factory-startup", "-noaudio", "-P", SCRIPT,
+                                  "--", "--demo", out, "--limit", "20", "--quiet"],
+                                 capture_output=True, text=True, cwd=ROOT, timeout=900)
+        assert res.returncode == 0, res.stderr[-3000:]
+        outs[how] = dataset.load_dataset(out / "dataset")
+    a, b = outs["module"], outs["binary"]
+    assert len(a["imagename"]) == 20 and list(a["imagename"]) == list(b["imagename"])
+    for key in ("gt2d", "gt3d", "pose", "shape", "align_rotation", "align_scale",
+                "map_offset", "map_scale"):
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-4, err_msg=key)
+    mask = a["template"].mask(256)
+    np.testing.assert_array_equal(mask, b["template"].mask(256))
+    for k in (0, 19):
+        pa, _ = read_png(tmp_path / "module" / "dataset" / a["mapname"][k])
+        pb, _ = read_png(tmp_path / "binary" / "dataset" / b["mapname"][k])
+        assert np.abs(pa.astype(int) - pb.astype(int)).max() <= 1

@@ -1,0 +1,36 @@
+"""What the dataset job's tests share: running the script, its arguments, OUT's digest."""
+import hashlib
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "blender_scripts", "bake_dataset.py")
+NAN_ROWS = (5, 77)
+
+
+def run_job(*args, timeout=300, env=None):
+    env = dict(os.environ if env is None else env, PYTHONPATH=ROOT)
+    return subprocess.run([sys.executable, SCRIPT, *map(str, args)], capture_output=True,
+                          text=True, cwd=ROOT, timeout=timeout, env=env)
+
+
+def job_args(inputs, out, *extra):
+    return ["--annot", inputs["annot"], "--smpl", inputs["model"], "--template",
+            inputs["template"], "--out", out, "--format", "npy", "--size", "64", "--quiet",
+            *extra]
+
+
+def tree_digest(out):
+    """sha256 of every file in OUT but the logs, by relative path."""
+    digests = {}
+    for root, _, files in os.walk(out):
+        for name in files:
+            if name.endswith(".log"):
+                continue
+            path = os.path.join(root, name)
+            with open(path, "rb") as fh:
+                digests[os.path.relpath(path, out)] = hashlib.sha256(fh.read()).hexdigest()
+    return digests
+
+
