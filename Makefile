@@ -24,7 +24,8 @@ $(VENV_NP2)/.ready: pyproject.toml Makefile
 	touch $@
 
 demo: $(VENV)/.ready
-	$(PY) blender_scripts/demo.py --out $(DEMO_OUT)
+	$(PY) blender_scripts/bake_dataset.py --demo $(DEMO_OUT)
+	$(PY) blender_scripts/demo.py --out $(DEMO_OUT)/pipeline
 
 test: $(VENV)/.ready test-core
 	$(PY) -m pytest -q

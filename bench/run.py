@@ -364,7 +364,107 @@ def accuracy_section(body):
     return lines
 
 
-SECTIONS = {"files": model_files_section, "lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
+def _timed_job(args):
+    start = time.perf_counter()
+    res = subprocess.run([sys.executable, os.path.join(ROOT, "blender_scripts", "bake_dataset.py"),
+                          *map(str, args), "--quiet"], capture_output=True, text=True, cwd=ROOT)
+    if res.returncode:
+        raise RuntimeError(res.stderr[-2000:])
+    return time.perf_counter() - start
+
+
+def _job_profile(args):
+    """Seconds per frame by where they go, from cProfile of the job in one process."""
+    import cProfile
+    import pstats
+    sys.path.insert(0, os.path.join(ROOT, "blender_scripts"))
+    import bake_dataset
+    prof = cProfile.Profile()
+    prof.enable()
+    bake_dataset.main(["bake_dataset.py", *map(str, args), "--workers", "0", "--quiet"])
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    buckets = {"PNG save (Blender image API)": ("images.py", "write"),
+               "map product (scipy sparse)": ("~", "csr_matvecs"),
+               "LBS": ("lbs.py", None), "alignment": ("align.py", None),
+               "annot.h5 reads (h5py)": ("annot.py", None)}
+    out = {k: 0.0 for k in buckets}
+    total = 0.0
+    for (path, _, func), (_, _, tt, ct, _) in stats.items():
+        total += tt
+        for name, (where, fname) in buckets.items():
+            if where in path and (fname is None or fname in func):
+                out[name] += ct if fname else tt
+    return out, total
+
+
+def dataset_section(body):
+    """The whole dataset job, end to end, as a user runs it."""
+    import shutil
+    import tempfile
+    from densebody_addon.core import annot, posmap, synthetic as syn, uvmap
+    work = tempfile.mkdtemp(prefix="bench_dataset_")
+    model_path = os.path.join(work, "neutral_smpl_with_cocoplus_reg.pkl")
+    syn.write_hmr_pkl(body, model_path)
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, 256, 4, "extend"))
+    tpl_path = os.path.join(work, "uv_template.npz")
+    t.save(tpl_path)
+    n = 6000
+    annot.write_annot(os.path.join(work, "annot.h5"), syn.make_annot(body.model(), n, seed=3))
+    base = ["--annot", os.path.join(work, "annot.h5"), "--smpl", model_path, "--template",
+            tpl_path, "--size", 256]
+    runs = {}
+    try:
+        for label, extra in (("png8 (default)", []), ("npy (no image encoding)",
+                                                      ["--format", "npy"])):
+            times = {}
+            for limit in (n // 2, n):
+                out = os.path.join(work, f"out_{len(runs)}_{limit}")
+                times[limit] = _timed_job(base + ["--out", out, "--limit", limit, *extra])
+                shutil.rmtree(out)
+            runs[label] = times
+        profile, total = _job_profile(base + ["--out", os.path.join(work, "prof"),
+                                              "--limit", 1024])
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    lines = ["## Dataset job (`bake_dataset.py`, end to end)", "",
+             f"A synthetic annot.h5 of the real-size body, 256x256, align image, bbox encoding, "
+             f"{os.cpu_count()} worker processes (the default), whole command timed as a user "
+             f"runs it (start-up, validation, workers, merge). Steady rate: the extra "
+             f"{n // 2} rows of the {n}-row run over the {n // 2}-row one (start-up and merge "
+             "cancel out). Baseline in the same run: the same job writing .npy maps, which "
+             "leaves out Blender's PNG encoding.", "",
+             "| format | rows | whole command | rows/s (whole) | rows/s (steady) | Human3.6M "
+             "(312,188 rows) |", "|---|---:|---:|---:|---:|---:|"]
+    steady = {}
+    for label, times in runs.items():
+        rate = (n - n // 2) / max(times[n] - times[n // 2], 1e-9)
+        steady[label] = rate
+        for limit, sec in times.items():
+            lines.append(f"| {label} | {limit:,} | {sec:.1f} s | {limit / sec:,.0f} | "
+                         f"{rate:,.0f} | {312188 / rate / 60:.1f} min |")
+    png = steady["png8 (default)"]
+    lines += ["", f"PNG encoding costs the job {steady['npy (no image encoding)'] / png:.1f}x "
+              "(png8 vs npy, steady rates).", "",
+              "Where a frame's time goes (cProfile, the job in one process, 1,024 rows):", "",
+              "| part | ms per frame | share |", "|---|---:|---:|"]
+    for name, sec in profile.items():
+        lines.append(f"| {name} | {sec / 1024 * 1000:.2f} | {sec / total:.0%} |")
+    rest = total - sum(profile.values())
+    lines.append(f"| the rest (start-up, model and template loading, NumPy glue) | "
+                 f"{rest / 1024 * 1000:.2f} | {rest / total:.0%} |")
+    lines.append(f"| all (one process) | {total / 1024 * 1000:.2f} | 100% |")
+    lines += ["", f"Goal: >= 300 rows/s for the whole command on this 2-core machine "
+              f"(Human3.6M in under 20 min). Measured: {png:,.0f} rows/s steady "
+              f"({'met' if png >= 300 else 'NOT met'}); {312188 / png / 60:.0f} min for "
+              "Human3.6M. Bound: Blender's PNG save (the largest row above), once per frame "
+              "on each core; the NumPy work per frame is the rest."]
+    return lines
+
+
+SECTIONS = {"dataset": dataset_section, "files": model_files_section, "lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
             "accuracy": accuracy_section}
 
 
