@@ -49,6 +49,10 @@ def _parser():
     p.add_argument("--align", default="image", choices=["image", "none"])
     p.add_argument("--mesh", action="store_true", help="also write mesh.npy and joints.npy")
     p.add_argument("--layout", default="default", choices=["default", "densebody"])
+    p.add_argument("--images", help="folder of the frames (imagename relative to it): writes "
+                   "OUT/images/<imagename>, DenseBody's square crop around the 2D joints "
+                   "(--crop-margin px) resized to --size, with gt2d and the body moved into it")
+    p.add_argument("--crop-margin", type=int, default=40)
     p.add_argument("--engine", default="lookup", choices=["lookup", "blender"])
     p.add_argument("--shard", help="K/N: this run's part of the frames (default: "
                    "SLURM_ARRAY_TASK_ID / SLURM_ARRAY_TASK_COUNT when set)")
@@ -120,14 +124,19 @@ def _load_inputs(args):
     options = dataset.JobOptions(size=args.size, format=args.format, encoding=args.encoding,
                                  align=args.align, mesh=args.mesh, layout=args.layout,
                                  engine=args.engine, limit=args.limit,
-                                 value_range=list(args.value_range) if args.value_range else None)
+                                 value_range=list(args.value_range) if args.value_range else None,
+                                 images=os.path.abspath(args.images) if args.images else None,
+                                 crop_margin=args.crop_margin)
     try:
         options.check()
     except dataset.JobError as exc:
         fail(str(exc))
     if options.limit is not None and options.limit < 1:
         fail(f"--limit: expected a positive number of rows, found {options.limit}")
-    needs_bpy = options.format != "npy" or options.engine == "blender" or args.fbx
+    needs_bpy = (options.format != "npy" or options.engine == "blender" or args.fbx
+                 or args.images)
+    if args.images and not os.path.isdir(args.images):
+        fail(f"--images {args.images}: no such folder")
     if needs_bpy and not _has_bpy():
         fail(f"--format {options.format}{' --fbx' if args.fbx else ''} needs Blender: run under "
              "`blender -b -P` or pip install bpy==5.0.1 (--format npy with --template needs none)")
@@ -199,6 +208,9 @@ def _check_names(annot, options):
     for a in range(0, n, CHUNK):
         names = annot._names(a, min(n, a + CHUNK))
         for k, name in enumerate(names):
+            if options.images and not os.path.isfile(os.path.join(options.images, name)):
+                fail(f"{annot.path}: key 'imagename': row {a + k} names "
+                     f"{os.path.join(options.images, name)}, which does not exist")
             key = dataset.map_name(name, options)
             if key in seen:
                 fail(f"{annot.path}: key 'imagename': expected unique names, found {name!r} in "
@@ -327,6 +339,13 @@ def _work(out, options, model, template, annot, chunks, stop_when_orphaned=None)
             baked, _ = bake_mod.bake_positions(template, vertices, options.size, margin)
             baked[~mask] = 0
             return baked
+    crop = None
+    if options.images:
+        from densebody_addon.blender import images
+
+        def crop(name, rel, left, top, side):
+            images.crop_frame(os.path.join(options.images, name), os.path.join(out, rel),
+                              int(left), int(top), int(side), options.size)
     done = 0
     try:
         for c, a, b in chunks:
@@ -335,7 +354,8 @@ def _work(out, options, model, template, annot, chunks, stop_when_orphaned=None)
             rows = annot.rows(a, b)
             part, meshes, joints = dataset.process_chunk(
                 model, template, options, rows, a,
-                lambda rel, buf: writer.write(os.path.join(out, rel), buf), frame_maps, bake)
+                lambda rel, buf: writer.write(os.path.join(out, rel), buf), frame_maps, bake,
+                crop)
             dataset.write_chunk(out, c, part, meshes, joints)
             done += int(part["kept"].sum())
     finally:

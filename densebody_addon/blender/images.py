@@ -12,6 +12,7 @@ import bpy
 import numpy as np
 
 FORMATS = {".png": "PNG", ".exr": "OPEN_EXR"}
+READABLE = (".png", ".exr", ".jpg", ".jpeg")
 
 
 def _format_of(path):
@@ -84,9 +85,12 @@ def image_to_array(image) -> np.ndarray:
 
 
 def load_image(path) -> np.ndarray:
-    """Read an image written by :func:`save_image` (or any PNG/EXR) as (H, W, 3) float32."""
+    """Read an image written by :func:`save_image` (or any PNG/EXR/JPEG) as (H, W, 3)
+    float32."""
     path = os.fspath(path)
-    ext = _format_of(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in READABLE:
+        ext = _format_of(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such file")
     if ext == ".npy":
@@ -203,3 +207,47 @@ class MapWriter:
         if self._image is not None:
             bpy.data.images.remove(self._image)
             self._image = None
+
+
+def crop_frame(src, dst, left: int, top: int, side: int, size: int) -> None:
+    """The square ``side`` x ``side`` crop of the image file ``src`` whose top-left pixel is
+    (``left``, ``top``) (black where it leaves the frame), resized by Blender to ``size`` and
+    saved to ``dst`` in the format its extension names (JPEG or PNG), through a temporary name.
+    Pixel values are copied as stored (no colour conversion)."""
+    from ..core.files import temporary_name
+    src, dst = os.fspath(src), os.fspath(dst)
+    img = bpy.data.images.load(src, check_existing=False)
+    crop = None
+    try:
+        w, h = img.size
+        channels = img.channels
+        px = np.empty(w * h * channels, np.float32)
+        img.pixels.foreach_get(px)
+        frame = px.reshape(h, w, channels)[::-1]                 # row 0 at the top
+        out = np.zeros((side, side, 4), np.float32)
+        out[..., 3] = 1.0
+        x0, y0 = max(left, 0), max(top, 0)
+        x1, y1 = min(left + side, w), min(top + side, h)
+        if x1 > x0 and y1 > y0:
+            c = min(channels, 3)
+            out[y0 - top:y1 - top, x0 - left:x1 - left, :c] = frame[y0:y1, x0:x1, :c]
+            if channels < 3:   # grey frames: one value for R, G, B
+                out[y0 - top:y1 - top, x0 - left:x1 - left, 1:3] = frame[y0:y1, x0:x1, :1]
+        crop = bpy.data.images.new("densebody_crop", side, side, alpha=False)
+        crop.colorspace_settings.name = img.colorspace_settings.name
+        crop.pixels.foreach_set(out[::-1].ravel())
+        if side != size:
+            crop.scale(size, size)
+        ext = os.path.splitext(dst)[1].lower()
+        head = os.path.dirname(dst)
+        if head:
+            os.makedirs(head, exist_ok=True)
+        tmp = temporary_name(dst) + ext
+        crop.filepath_raw = tmp
+        crop.file_format = "JPEG" if ext in (".jpg", ".jpeg") else "PNG"
+        crop.save()
+        os.replace(tmp, dst)
+    finally:
+        bpy.data.images.remove(img)
+        if crop is not None:
+            bpy.data.images.remove(crop)

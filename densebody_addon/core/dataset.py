@@ -45,7 +45,7 @@ PART_DTYPE = np.dtype([
     ("row", "<i8"), ("kept", "?"), ("reflected", "?"), ("gt2d", "<f8", (14, 2)),
     ("gt3d", "<f8", (14, 3)), ("map_offset", "<f8", (3,)), ("map_scale", "<f8", (3,)),
     ("align_rotation", "<f8", (3, 3)), ("align_scale", "<f8"), ("align_translation", "<f8", (3,)),
-    ("align_centre", "<f8", (3,))])
+    ("align_centre", "<f8", (3,)), ("crop", "<i8", (3,))])
 
 
 class JobError(ValueError):
@@ -63,6 +63,8 @@ class JobOptions:
     engine: str = "lookup"         # lookup | blender
     limit: int = None
     value_range: list = None       # fixed encoding: [lo (3), hi (3)]
+    images: str = None             # folder of the frames: crops written to OUT/images/
+    crop_margin: int = 40          # DenseBody's margin around the 2D joints, in frame pixels
     inputs: dict = field(default_factory=dict)   # name -> sha256 of annot, model, template
 
     def check(self):
@@ -151,6 +153,22 @@ class FrameMaps:
         return out.reshape(-1, 4)
 
 
+def crop_box(gt2d, height, margin: int = 40):
+    """DenseBody's square crop around a frame's 2D joints: (left, top, side) in frame pixels
+    (origin top left), from gt2d (14, 2) in the y-up convention; integers, so the same crop
+    comes out wherever it is computed."""
+    x = gt2d[:, 0]
+    y = height - gt2d[:, 1]                                     # back to y down
+    side = int(np.ceil(max(np.ptp(x), np.ptp(y)) + 2 * margin))
+    left = int(np.floor(0.5 * (x.min() + x.max()) - side / 2))
+    top = int(np.floor(0.5 * (y.min() + y.max()) - side / 2))
+    return left, top, max(side, 1)
+
+
+def image_name(imagename: str) -> str:
+    return os.path.join("images", imagename)
+
+
 def _value_range(options):
     if options.value_range is None:
         raise JobError("--encoding fixed needs --value-range LO_X LO_Y LO_Z HI_X HI_Y HI_Z")
@@ -171,12 +189,15 @@ def encoding_of(options: JobOptions, vertices):
 
 
 def process_chunk(model, template, options: JobOptions, rows: dict, first_row: int,
-                  write_map, frame_maps: FrameMaps, bake=None):
+                  write_map, frame_maps: FrameMaps, bake=None, crop_image=None):
     """Maps and part records of one chunk of rows (from ``AnnotFile.rows``).
 
     ``write_map(relative_path, buffer)`` writes one file from a :class:`FrameMaps` buffer;
     ``bake(vertices (V, 3)) -> (S, S, 3)``, when given, replaces the lookup (``--engine
-    blender``). Returns (part records, meshes (k, V, 3) or None, joints (k, 14, 3) or None)
+    blender``); ``crop_image(imagename, relative_path, left, top, side)``, with
+    ``options.images``, writes the frame's crop (:func:`crop_box`) resized to the map's size;
+    the body, its alignment and gt2d then move into the crop's pixels (y up), so image and map
+    line up pixel for pixel. Returns (part records, meshes (k, V, 3) or None, joints (k, 14, 3) or None)
     with k the kept rows.
     """
     n = len(rows["valid"])
@@ -197,6 +218,23 @@ def process_chunk(model, template, options: JobOptions, rows: dict, first_row: i
         k = len(keep)
         rot, scale = np.broadcast_to(np.eye(3), (k, 3, 3)), np.ones(k)
         trans, centre, reflected = np.zeros((k, 3)), np.zeros((k, 3)), np.zeros(k, bool)
+    gt2d = rows["gt2d"][keep]
+    crops = np.zeros((len(keep), 3), np.int64)
+    if options.images:
+        names = rows["imagename"]
+        for j, r in enumerate(keep):
+            crops[j] = crop_box(gt2d[j], rows["height"][r], options.crop_margin)
+            crop_image(names[r], image_name(names[r]), *crops[j])
+        zoom = options.size / crops[:, 2]
+        # the crop's bottom-left corner in the y-up frame, then the resize
+        corner = np.stack([crops[:, 0], rows["height"][keep] - crops[:, 1] - crops[:, 2],
+                           np.zeros(len(keep))], axis=1).astype(np.float64)
+        gt2d = (gt2d - corner[:, None, :2]) * zoom[:, None, None]
+        if options.align == "image":
+            scale, trans = scale * zoom, (trans - corner) * zoom[:, None]
+            verts = ((verts - corner[:, None].astype(np.float32))
+                     * zoom[:, None, None].astype(np.float32))
+            lsp = (lsp - corner[:, None]) * zoom[:, None, None]
     offset, map_scale = encoding_of(options, verts)
     if options.encoding == "fixed":
         outside = np.any((verts < offset[:, None] - 1e-6)
@@ -219,7 +257,8 @@ def process_chunk(model, template, options: JobOptions, rows: dict, first_row: i
             np.floor(buf[:, :3] * 255.0 + 1e-4, out=buf[:, :3])
             buf[:, :3] /= 255.0
         write_map(map_name(names[r], options), buf)
-    part["gt2d"][keep] = rows["gt2d"][keep]
+    part["gt2d"][keep] = gt2d
+    part["crop"][keep] = crops
     part["gt3d"][keep] = rows["gt3d"][keep]
     part["map_offset"][keep] = offset
     part["map_scale"][keep] = map_scale
@@ -259,7 +298,8 @@ def merge(out, annot_file, options: JobOptions, chunks, producer: dict) -> dict:
         raise JobError(f"{out}: {len(missing)} of {len(chunks)} chunks are not done yet "
                        f"(first: rows {missing[0] * CHUNK}..); run the remaining shards first")
     cols = {k: [] for k in ("gt2d", "gt3d", "map_offset", "map_scale", "align_rotation",
-                            "align_scale", "align_translation", "align_centre")}
+                            "align_scale", "align_translation", "align_centre")
+            + (("crop",) if options.images else ())}
     names, pose, shape, skipped, reflected = [], [], [], [], []
     kept_total = 0
     for c, a, b in chunks:
@@ -284,6 +324,8 @@ def merge(out, annot_file, options: JobOptions, chunks, producer: dict) -> dict:
     data["shape"] = np.concatenate(shape).reshape(-1, 10)
     data["imagename"] = np.array(names, dtype=str)
     data["mapname"] = np.array([map_name(n, options) for n in names], dtype=str)
+    if options.images:
+        data["image"] = np.array([image_name(n) for n in names], dtype=str)
     data["producer"] = json.dumps(producer, sort_keys=True)
     if options.mesh:
         for kind in ("mesh", "joints"):

@@ -134,3 +134,44 @@ def test_demo_under_debian_blender_equals_the_bpy_module(tmp_path):
         pa, _ = read_png(tmp_path / "module" / "dataset" / a["mapname"][k])
         pb, _ = read_png(tmp_path / "binary" / "dataset" / b["mapname"][k])
         assert np.abs(pa.astype(int) - pb.astype(int)).max() <= 1
+
+
+def test_images_are_cropped_and_line_up_with_gt2d_and_the_body(job_inputs, small_model,
+                                                               tmp_path):
+    """Frames with a bright square at each 2D joint: in the crops the squares sit where the
+    annotation's gt2d says, and the aligned body's joints fall on them."""
+    from densebody_addon.blender import images
+    from densebody_addon.core import annot, synthetic
+    data = synthetic.make_annot(small_model, 6, seed=11)
+    annot.write_annot(tmp_path / "annot.h5", data)
+    frames = tmp_path / "frames"
+    for k, name in enumerate(data["imagename"]):
+        img = np.zeros((1000, 1000, 3), np.float32)
+        for x, y, _ in data["gt2d"][k].reshape(14, 3):
+            img[int(y) - 15:int(y) + 16, int(x) - 15:int(x) + 16] = 1.0
+        images.save_image(frames / name.replace(".jpg", ".png"), img, 8)
+        os.replace(frames / name.replace(".jpg", ".png"), frames / name)   # PNG bytes, .jpg name
+    inputs = dict(job_inputs, annot=tmp_path / "annot.h5")
+    out = tmp_path / "out"
+    res = run_job(*job_args(inputs, out, "--format", "png8", "--images", frames,
+                            "--workers", "1"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    ds = dataset.load_dataset(out)
+    for k in range(6):
+        left, top, side = ds["crop"][k]
+        raw = data["gt2d"][k].reshape(14, 3)[:, :2]
+        assert raw.min(0).min() >= min(left, top) and side >= np.ptp(raw, axis=0).max() + 80
+        zoom = 64 / side
+        want = np.stack([(raw[:, 0] - left) * zoom, 64 - (raw[:, 1] - top) * zoom], axis=1)
+        np.testing.assert_allclose(ds["gt2d"][k], want, atol=1e-9)
+        crop = images.load_image(out / ds["image"][k]) * 255   # a JPEG, as its name says
+        assert crop.shape[:2] == (64, 64)
+        rows = np.clip((64 - want[:, 1]).astype(int), 0, 63)
+        cols = np.clip(want[:, 0].astype(int), 0, 63)
+        assert crop[rows, cols, 0].mean() > 200 and crop[..., 0].mean() < 128
+        # the aligned body's LSP joints in the crop's pixels
+        verts = small_model.forward(data["pose"][k], data["shape"][k], dtype=np.float64).vertices
+        lsp = small_model.regress(verts, "lsp")[0]
+        placed = (lsp - ds["align_centre"][k]) @ ds["align_rotation"][k] * ds["align_scale"][k] \
+            + ds["align_translation"][k]
+        assert np.abs(placed[:, :2] - ds["gt2d"][k]).mean() < 1.0
