@@ -46,6 +46,21 @@ def _add_body(model, template=None):
     return bpy.context.active_object
 
 
+def test_the_body_stands_up_in_blender(addon, files, small_body):
+    """Blender is z up: the body's height (SMPL's y extent) is its z extent in the scene, its
+    face (SMPL's +z) looks along Blender's -y, in world space as Blender evaluates it."""
+    obj = _add_body(files[0], files[1])
+    bpy.context.view_layer.update()
+    world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+    height = np.ptp(small_body.v_template[:, 1])
+    np.testing.assert_allclose(np.ptp(world[:, 2]), height, rtol=1e-6)
+    np.testing.assert_allclose(obj.dimensions.z, height, rtol=1e-6)
+    top = np.argmax(small_body.v_template[:, 1])
+    assert world[top, 2] == pytest.approx(world[:, 2].max())
+    front = np.argmax(small_body.v_template[:, 2])
+    assert world[front, 1] == pytest.approx(world[:, 1].min())
+
+
 def test_shape_and_pose_sliders_move_the_mesh_like_the_model(addon, files, small_body):
     model = small_body.model()
     obj = _add_body(files[0], files[1])
@@ -72,9 +87,11 @@ def test_shape_and_pose_sliders_move_the_mesh_like_the_model(addon, files, small
     np.testing.assert_allclose(body.vertices_of(obj), expect, atol=1e-6)
     assert np.abs(expect - small_body.v_template).max() > 0.05   # the knee really moved
 
+    props.pose[0] = (0.3, -0.2, 0.1)            # the root's turn is kept
     assert bpy.ops.densebody.random_pose(seed=3, scale=0.4) == {"FINISHED"}
     pose = np.array([list(r) for r in props.pose])
-    assert np.abs(pose[1:]).max() > 0.1 and np.all(pose[0] == 0)
+    assert np.abs(pose[1:]).max() > 0.1
+    np.testing.assert_allclose(pose[0], (0.3, -0.2, 0.1), atol=1e-7)
     expect = model.forward(pose[None], betas[None], dtype=np.float64).vertices[0]
     np.testing.assert_allclose(body.vertices_of(obj), expect, atol=1e-6)
 
@@ -105,7 +122,7 @@ def test_bad_choices_are_reported_and_leave_nothing(addon, files, tmp_path):
     garbage = tmp_path / "garbage.pkl"
     garbage.write_bytes(b"\x80\x02cos\nsystem\nq\x00X\x02\x00\x00\x00idq\x01\x85q\x02Rq\x03.")
     settings.model_path = str(garbage)
-    with pytest.raises(RuntimeError, match="garbage.pkl"):
+    with pytest.raises(RuntimeError, match="garbage.pkl: refusing to load global 'os.system'"):
         bpy.ops.densebody.add_body()
     assert len(bpy.data.objects) == before
     obj = _add_body(files[0], files[1])

@@ -171,12 +171,16 @@ def test_numpy_maps_equal_the_bake_of_debian_blender(tmp_path):
         assert res["max_diff"] < 1e-5 and res["pixels"] > 1000, (margin, res)
 
 
-def test_margin_can_be_changed_without_a_new_bake(small_body):
+def test_margin_can_be_changed_without_a_new_bake(small_body, small_model):
+    """A margin-0 bake given DenseBody's margin afterwards: the map equals the margin rules
+    written as loops (tests/core's reference) applied to the covered pixels."""
+    from tests.core.test_posmap import _reference_map
     t = _template(small_body)
     plain = bake.bake_lookup(t, 96, margin=0)
-    baked = bake.bake_lookup(t, 96, margin=3, margin_mode="densebody")
     derived = plain.with_margin(3, "densebody")
-    for key in ("pixel", "margin_pixel", "margin_nbr", "margin_offsets"):
-        np.testing.assert_array_equal(getattr(derived, key), getattr(baked, key))
-    np.testing.assert_array_equal(derived.margin_coef, baked.margin_coef)
+    assert derived.margin == 3 and derived.margin_mode == "densebody"
+    verts = small_model.forward(np.full((1, 72), 0.2)).vertices[0].astype(np.float64)
+    t.add_lookup(derived)
+    np.testing.assert_allclose(t.position_map(verts, 96), _reference_map(derived, t.faces, verts),
+                               atol=1e-6)
     assert derived.mask.sum() > plain.mask.sum()

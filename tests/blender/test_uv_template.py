@@ -98,6 +98,15 @@ def test_without_model_triangulation_is_deterministic_fans(small_fbx, small_body
     np.testing.assert_array_equal(tpl.texcoords, small_body.texcoords)
     np.testing.assert_array_equal(tpl.vt_to_v[tpl.vt_faces], tpl.faces)
     assert "model_fit" not in report
+    # the documented rule: polygon (c0, c1, ..., cn) -> (c0, ck, ck+1), in polygon order
+    scene.reset_scene()
+    mesh = importer.import_mesh(small_fbx[0])
+    expect = [(mesh.corner_v[s], mesh.corner_v[s + k], mesh.corner_v[s + k + 1])
+              for s, n in zip(mesh.loop_start, mesh.loop_total) for k in range(1, n - 1)]
+    np.testing.assert_array_equal(tpl.faces, np.array(expect))
+    # fans keep each polygon's orientation: no UV triangle turns over
+    assert report["template"]["flipped_uv_triangles"] == 0
+    assert report["template"]["degenerate_uv_triangles"] == 0
     scene.reset_scene()
     again, _ = template.template_from_file(small_fbx[0])
     np.testing.assert_array_equal(again.faces, tpl.faces)

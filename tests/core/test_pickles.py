@@ -203,3 +203,38 @@ def test_unlisted_globals_are_refused_naming_file_and_global(tmp_path, module, n
     with pytest.raises(smpl.ModelFileError) as err:
         smpl.load_model(path)
     assert f"{path}: refusing to load global '{module}.{name}'" in str(err.value)
+
+
+def test_dump_py2_writes_python2_str_opcodes(tmp_path):
+    """Keys and ASCII text as Python 2 ``str`` (BINSTRING), never Python 3's unicode opcodes."""
+    import pickletools
+    path = tmp_path / "x.pkl"
+    pickles.dump_py2({"bs_style": "lbs", "v_template": np.zeros((2, 3)),
+                      "long": "x" * 300, "raw": b"\x00\xff"}, path)
+    ops = [op.name for op, _, _ in pickletools.genops(path.read_bytes())]
+    assert "SHORT_BINSTRING" in ops and "BINSTRING" in ops
+    assert not {"BINUNICODE", "SHORT_BINUNICODE", "BINUNICODE8", "BINBYTES",
+                "SHORT_BINBYTES"} & set(ops)
+    assert ops[0] == "PROTO" and "FRAME" not in ops
+
+
+def test_sparse_csr_and_coo_states_load(tmp_path, rng):
+    dense = np.where(rng.random((5, 7)) < 0.4, rng.normal(size=(5, 7)), 0.0)
+    rows, cols = np.nonzero(dense)
+    csr = fx.csc_state(dense.T)            # a csc of the transpose is the csr of the matrix
+    csr["format"] = "csr"
+    csr["_shape"] = dense.shape
+    coo = {"_shape": dense.shape, "maxprint": 50, "row": rows.astype(np.int32),
+           "col": cols.astype(np.int32), "data": dense[rows, cols], "format": "coo"}
+    for module, name, state in (("scipy.sparse.csr", "csr_matrix", csr),
+                                ("scipy.sparse.coo", "coo_matrix", coo)):
+        path = tmp_path / f"{name}.pkl"
+        path.write_bytes(fx.py2_protocol0({"m": fx.Py2Object(module, name, state)}))
+        np.testing.assert_array_equal(pickles.load(path)["m"], dense, err_msg=name)
+
+
+def test_python3_bytes_through_codecs_encode_load(small_body, tmp_path):
+    """A Python 3 protocol-2 pickle stores array bytes as _codecs.encode(str, 'latin1')."""
+    raw = fx.py3_protocol2({"x": np.arange(5.0)})
+    assert b"_codecs\nencode" in raw
+    np.testing.assert_array_equal(pickles.loads(raw)["x"], np.arange(5.0))

@@ -78,15 +78,31 @@ def test_position_map_of_a_linear_field_is_exact_on_covered_pixels(small_body):
     assert np.all(maps[~table.mask] == 0)
 
 
-def test_gather_equals_the_sparse_rows(small_body, small_model, rng):
-    size = 64
+def _reference_map(table, faces, verts):
+    """A map written out from its definition: each covered pixel the barycentric mix of its
+    triangle's corners (one pixel at a time), then the margin by the loop reference."""
+    size = table.size
+    image = np.zeros((size, size, verts.shape[1]))
+    filled = np.zeros((size, size), bool)
+    for p, f, w in zip(table.pixel, table.face, table.bary.astype(np.float64)):
+        r, c = divmod(int(p), size)
+        image[r, c] = w[0] * verts[faces[f, 0]] + w[1] * verts[faces[f, 1]] + \
+            w[2] * verts[faces[f, 2]]
+        filled[r, c] = True
+    return _slow_margin(image, filled, table.margin, table.margin_mode)[0]
+
+
+def test_maps_and_sparse_rows_match_the_definition(small_body, small_model, rng):
+    size = 48
     t = _template(small_body, [size])
-    verts = small_model.forward(rng.normal(size=(3, 72)) * 0.3).vertices
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices
     maps = t.position_map(verts, size)
-    assert maps.dtype == np.float32 and maps.shape == (3, size, size, 3)
+    assert maps.dtype == np.float32 and maps.shape == (2, size, size, 3)
     rows, pixels = posmap.pixel_rows(t.lookup(size), t.faces, t.num_vertices)
-    for k in range(3):
-        np.testing.assert_allclose(maps[k].reshape(-1, 3)[pixels], rows @ verts[k], atol=2e-6)
+    for k in range(2):
+        ref = _reference_map(t.lookup(size), t.faces, verts[k].astype(np.float64))
+        np.testing.assert_allclose(maps[k], ref, atol=2e-6)
+        np.testing.assert_allclose(rows @ verts[k], ref.reshape(-1, 3)[pixels], atol=2e-6)
 
 
 def test_sparse_product_and_numpy_gather_make_the_same_maps(small_body, small_model, rng):
@@ -311,3 +327,40 @@ def test_noisy_resample_does_not_depend_on_units(full_body, units_case, rest):
         assert values.max() < 0.0029, errors
     else:
         assert values.max() < 0.005, errors
+
+
+def test_bilinear_and_densebody_read_the_map_the_right_way_round(small_body):
+    """A field linear in the texcoords: bilinear sampling gives it exactly at vertices whose
+    four neighbouring pixels hold it; DenseBody's 3x3 mean is within a pixel of it."""
+    size = 96
+    t = _template(small_body, [size])
+    counts = np.bincount(t.vt_to_v, minlength=t.num_vertices)
+    seam = counts > 1
+    uv = np.zeros((t.num_vertices, 2))
+    uv[t.vt_to_v] = t.texcoords
+    field = np.column_stack([uv, 2 * uv[:, 0] - uv[:, 1]])
+    maps = t.position_map(field, size)[None]
+    table = t.lookup(size)
+    exact = np.zeros(size * size, bool)   # pixels that hold the field at their centre
+    exact[table.pixel[~np.any(seam[t.faces[table.face]], axis=1)]] = True
+    exact = exact.reshape(size, size)
+    vt = np.flatnonzero(~seam[t.vt_to_v])
+    rc = uvmap.uv_to_pixel(t.texcoords[vt], size)
+    r0, c0 = np.floor(rc).astype(int).T
+    inside = (r0 >= 0) & (c0 >= 0) & (r0 < size - 1) & (c0 < size - 1)
+    vt, r0, c0 = vt[inside], r0[inside], c0[inside]
+    good = exact[r0, c0] & exact[r0 + 1, c0] & exact[r0, c0 + 1] & exact[r0 + 1, c0 + 1]
+    assert good.sum() > 100
+    v = t.vt_to_v[vt[good]]
+    bilinear = t.resample(maps, size, method="bilinear")[0]
+    np.testing.assert_allclose(bilinear[v], field[v], atol=1e-6)
+    dense = t.resample(maps, size, method="densebody")[0]
+    block = np.ones(len(vt), bool)
+    rr, cc = np.rint(uvmap.uv_to_pixel(t.texcoords[vt], size)).astype(int).T
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            block &= exact[np.clip(rr + dr, 0, size - 1), np.clip(cc + dc, 0, size - 1)]
+    v = t.vt_to_v[vt[block]]
+    assert len(v) > 50
+    err = np.abs(dense[v] - field[v]).max(axis=1)
+    assert err.max() < 3.0 / size   # the field changes by at most 3 per unit of u or v

@@ -50,6 +50,10 @@ def _good(body):
      "key 'weights': expected finite values"),
     ("J_regressor", lambda a: pickles.SparseMatrix.from_dense(1.5 * a.to_array()),
      "key 'J_regressor': expected rows that sum to 1"),
+    ("J_regressor", lambda a: pickles.SparseMatrix.from_dense(
+        a.to_array() * np.where(np.arange(a.shape[0]) == 3, 1.02, 1.0)[:, None]),
+     "key 'J_regressor': expected rows that sum to 1, found row 3 sums to 1.0200"),
+    ("weights", lambda a: a * 0.98, "key 'weights': expected rows that sum to 1"),
     ("kintree_table", lambda a: _set(a, (0, 3), 6), "key 'kintree_table': expected a tree"),
     ("f", lambda a: a + 10 ** 6, "key 'f': expected vertex indices"),
 ])
@@ -98,3 +102,21 @@ def test_regressors(small_model, rng):
                                smpl_joints[:, [8, 20, 12]], atol=1e-5)
     with pytest.raises(KeyError, match="no 'h36m' regressor"):
         small_model.regress(np.zeros((nv, 3)), "h36m")
+
+
+def test_row_sums_within_the_tolerance_load(tmp_path, small_body):
+    data = _good(small_body)
+    data["weights"] = small_body.weights * 1.005      # files store float32-rounded weights
+    smpl.load_model(_write(tmp_path, data))
+
+
+def test_kintree_with_joints_out_of_order_and_flat_shapedirs(tmp_path, small_body):
+    """kintree_table's second row names the joints: columns in any order give the same
+    parents; shapedirs stored as (V * 3, B) (some conversions flatten it) are reshaped."""
+    data = _good(small_body)
+    order = np.random.default_rng(0).permutation(24)
+    data["kintree_table"] = small_body.kintree_table[:, order]
+    data["shapedirs"] = small_body.shapedirs.reshape(-1, small_body.shapedirs.shape[2])
+    m = smpl.load_model(_write(tmp_path, data))
+    np.testing.assert_array_equal(m.parents, smpl.SMPL_PARENTS)
+    np.testing.assert_array_equal(m.shapedirs, small_body.shapedirs)
