@@ -60,3 +60,17 @@ def read_png(path):
         pix = (out[:, 0::2] << 8) | out[:, 1::2]
         return pix.reshape(height, width, channels).astype(np.uint16), 16
     return out.reshape(height, width, channels).astype(np.uint8), 8
+
+
+def write_png(path, pixels):
+    """An 8-bit RGB PNG from pixels (H, W, 3) uint8, rows top-down, filter 0 (for tests)."""
+    pixels = np.ascontiguousarray(pixels, np.uint8)
+    h, w, _ = pixels.shape
+    raw = b"".join(b"\x00" + pixels[r].tobytes() for r in range(h))
+
+    def chunk(kind, body):
+        return (struct.pack(">I", len(body)) + kind + body
+                + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF))
+    with open(path, "wb") as fh:
+        fh.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                 + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
