@@ -1,0 +1,128 @@
+"""Fitting SMPL to UV position maps: the Jacobian, recovery of known bodies, noise, options."""
+import numpy as np
+import pytest
+
+from densebody_addon.core import fit, posmap, uvmap
+
+pytest.importorskip("scipy")
+
+
+def _template(body, size):
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, size, 4, "extend"))
+    return t
+
+
+@pytest.fixture(scope="module")
+def full_case(full_body):
+    """The real-size body at 256, four posed and shaped bodies in image pixels (180 per metre,
+    any heading), as --align image gives them."""
+    model = full_body.model()
+    rng = np.random.default_rng(21)
+    pose = rng.normal(size=(4, 72)) * 0.3
+    pose[:, :3] = rng.normal(size=(4, 3)) * 1.2
+    betas = rng.normal(size=(4, 10))
+    verts = model.forward(pose, betas, dtype=np.float64).vertices * 180 + [300.0, 250, 10]
+    t = _template(full_body, 256)
+    return model, t, pose, betas, verts, np.ascontiguousarray(t.position_map(verts, 256))
+
+
+def test_jacobian_matches_finite_differences(small_model, rng):
+    body = fit._Body(small_model)
+    pose, betas = rng.normal(size=72) * 0.4, rng.normal(size=10)
+    pose[3:6] = 0.0                                 # a joint exactly at rest (r = 0)
+    verts, jac = fit.body_jacobian(body, pose, betas)
+    ref = small_model.forward(pose[None], betas[None], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(verts, ref, atol=1e-12)
+    params, eps = np.concatenate([pose, betas]), 1e-6
+    for q in range(82):
+        d = np.zeros(82)
+        d[q] = eps
+        hi, _ = fit.body_jacobian(body, (params + d)[:72], (params + d)[72:], False)
+        lo, _ = fit.body_jacobian(body, (params - d)[:72], (params - d)[72:], False)
+        fd = (hi - lo) / (2 * eps)
+        np.testing.assert_allclose(jac[:, :, q], fd, atol=1e-7 * max(1.0, np.abs(fd).max()),
+                                   err_msg=f"parameter {q}")
+
+
+def test_rodrigues_derivative_at_zero_and_pi(rng):
+    for r in (np.zeros(3), np.array([np.pi - 1e-9, 0, 0]), rng.normal(size=3)):
+        d = fit.rodrigues_derivative(r)
+        for c in range(3):
+            e = np.zeros(3)
+            e[c] = 1e-7
+            from densebody_addon.core.lbs import rodrigues
+            fd = (rodrigues(r + e) - rodrigues(r - e)) / 2e-7
+            np.testing.assert_allclose(d[:, :, c], fd, atol=1e-6)
+
+
+def _angles(pose_a, pose_b):
+    """Per joint, the angle (degrees) between two local rotations."""
+    from densebody_addon.core.lbs import rodrigues
+    ra, rb = rodrigues(pose_a.reshape(-1, 3)), rodrigues(pose_b.reshape(-1, 3))
+    cos = (np.einsum("jab,jab->j", ra, rb) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_exact_maps_give_back_the_parameters(full_case):
+    model, t, pose, betas, verts, maps = full_case
+    res = fit.fit_maps(model, t, maps, 256)
+    np.testing.assert_allclose(res.vertices, verts, atol=1e-6)          # image pixels
+    np.testing.assert_allclose(res.betas, betas, atol=1e-6)
+    np.testing.assert_allclose(res.scale, 180, rtol=1e-9)
+    for k in range(len(maps)):
+        assert _angles(res.pose[k], pose[k]).max() < 0.1
+    assert np.all(res.residual < 1e-6) and np.all(res.converged)
+
+
+def test_noisy_and_8_bit_maps_within_the_floors(full_case):
+    """5 mm of noise: <= 1 mm mean vertex error (lsq: about 2.6); 8-bit: <= 0.5 mm."""
+    model, t, pose, betas, verts, maps = full_case
+    px_per_mm = 180 / 1000
+    noisy = maps + 5 * px_per_mm * np.random.default_rng(3).normal(size=maps.shape)
+    res = fit.fit_maps(model, t, noisy, 256)
+    err = np.linalg.norm(res.vertices - verts, axis=2).mean() / px_per_mm
+    assert err <= 1.0, err
+    lsq = np.linalg.norm(t.resample(noisy.astype(np.float32), 256) - verts, axis=2).mean()
+    assert err * 2 < lsq / px_per_mm
+    enc = t.position_map(verts, 256, encoding="bbox").quantized(8)
+    res8 = fit.fit_maps(model, t, enc, 256)
+    err8 = np.linalg.norm(res8.vertices - verts, axis=2).mean() / px_per_mm
+    assert err8 <= 0.5, err8
+
+
+def test_per_axis_scale_for_maps_whose_box_was_lost(full_case):
+    """DenseBody's own predictions: per-axis box-encoded values, box unknown."""
+    model, t, pose, betas, verts, maps = full_case
+    enc = t.position_map(verts[:2], 256, encoding="bbox")
+    res = fit.fit_maps(model, t, enc.maps, 256, per_axis_scale=True)
+    back = res.vertices * enc.scale[:, None] + enc.offset[:, None]
+    np.testing.assert_allclose(back, verts[:2], atol=1e-4)
+    assert res.scale.shape == (2, 3)
+    np.testing.assert_allclose(res.scale, 180 / enc.scale, rtol=1e-6)
+
+
+def test_robust_loss_ignores_background_bleed(full_case):
+    model, t, pose, betas, verts, maps = full_case
+    bad = maps[:1].copy()
+    mask = t.mask(256)
+    rng = np.random.default_rng(5)
+    covered = np.argwhere(mask)
+    pick = covered[rng.choice(len(covered), len(covered) // 50, replace=False)]
+    bad[0, pick[:, 0], pick[:, 1]] = 0.0                     # 2% of pixels: background
+    plain = fit.fit_maps(model, t, bad, 256)
+    robust = fit.fit_maps(model, t, bad, 256, robust=2.0)
+    err_plain = np.linalg.norm(plain.vertices[0] - verts[0], axis=1).mean()
+    err_robust = np.linalg.norm(robust.vertices[0] - verts[0], axis=1).mean()
+    assert err_robust < 0.15 and err_plain > 10 * err_robust, (err_robust, err_plain)
+
+
+def test_bad_input(full_case, small_model):
+    model, t, *_ = full_case
+    with pytest.raises(ValueError, match="expected"):
+        fit.fit_maps(model, t, np.zeros((2, 256, 200, 3)))
+    with pytest.raises(ValueError, match="not the same body"):
+        fit.fit_maps(small_model, t, np.zeros((1, 256, 256, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        fit.fit_maps(model, t, np.full((1, 256, 256, 3), np.nan))
