@@ -301,6 +301,7 @@ class _PixelData:
         self.target = flat_map[self.pixel]
         self.robust = robust
         self.size = self.target.size
+        self.energy = float(np.sum(self.target * self.target))
         return self
 
     def evaluate(self, placed):
@@ -334,44 +335,42 @@ class _PixelData:
         return h, g
 
 class _NormalData:
-    """Every covered pixel at once through the normal matrix: with R the pixel rows,
-    |R X - m|^2 = sum_c X_c^T N X_c - 2 b_c . X_c + |m|^2, N = R^T R (V, V) made once and
-    b = R^T m per map, so a round costs a sparse product with the vertices, not a pass over
-    the pixels (least squares only)."""
+    """Every covered pixel at once, least squares only: with R the pixel rows (K, V), the
+    Gauss-Newton matrix is sum_c J_c^T N J_c with N = R^T R (V, V) made once, so a round costs
+    sparse products with the vertices instead of a pass of the Jacobian over every pixel.
+    Residuals themselves are R X - m (exact to the last bit near a perfect fit)."""
 
     def __init__(self, template, size, body):
         import scipy.sparse as sp
         table = template.lookup(size)
         nv = template.num_vertices
-        rows = sp.csr_matrix((table.bary.astype(np.float64).ravel(),
-                              (np.repeat(np.arange(len(table.pixel)), 3),
-                               template.faces[table.face].ravel())),
-                             shape=(len(table.pixel), nv))
-        self.rows_t = rows.T.tocsr()
-        self.normal_matrix = (rows.T @ rows).tocsr()
+        self.rows = sp.csr_matrix((table.bary.astype(np.float64).ravel(),
+                                   (np.repeat(np.arange(len(table.pixel)), 3),
+                                    template.faces[table.face].ravel())),
+                                  shape=(len(table.pixel), nv))
+        self.rows_t = self.rows.T.tocsr()
+        self.normal_matrix = (self.rows_t @ self.rows).tocsr()
         self.pixel = table.pixel
         self.body = body
 
     def bind(self, flat_map, robust):
-        target = flat_map[self.pixel]
-        self.b = self.rows_t @ target                                     # (V, 3)
-        self.mm = float(np.sum(target * target))
-        self.size = target.size
+        self.target = flat_map[self.pixel]
+        self.energy = float(np.sum(self.target * self.target))
+        self.size = self.target.size
         return self
 
     def evaluate(self, placed):
-        nx = self.normal_matrix @ placed
-        loss = float(np.sum(placed * nx) - 2 * np.sum(self.b * placed) + self.mm)
-        return max(loss, 0.0), (placed, nx)
+        r = self.rows @ placed - self.target
+        return float(np.sum(r * r)), r
 
-    def normal(self, jac, state):
-        placed, nx = state
+    def normal(self, jac, res):
         npar = jac.shape[2]
         h, g = np.zeros((npar, npar)), np.zeros(npar)
+        back = self.rows_t @ res                                          # (V, 3)
         for c in range(3):
             jc = np.ascontiguousarray(jac[:, c, :])
             h += jc.T @ (self.normal_matrix @ jc)
-            g += jc.T @ (nx[:, c] - self.b[:, c])
+            g += jc.T @ back[:, c]
         return h, g
 
 
@@ -407,7 +406,7 @@ def _lm(data, params, per_axis, max_iter, tol):
     placed, jac = _placed_jacobian(body, params, per_axis)
     loss, state = data.evaluate(placed)
     converged = False
-    it = 0
+    it, gain = 0, np.inf
     for it in range(1, max_iter + 1):
         h, g = data.normal(jac, state)
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
@@ -431,11 +430,12 @@ def _lm(data, params, per_axis, max_iter, tol):
         gain = (loss - loss_t) / max(loss, 1e-300)
         params, loss, state = trial, loss_t, state_t
         lam = max(lam / 10, 1e-12)
-        if gain < tol:
+        if gain < tol or loss <= 1e-24 * data.energy:   # no more to gain, or an exact fit
             converged = True
             break
         placed, jac = _placed_jacobian(body, params, per_axis)
-    return params, float(np.sqrt(loss / max(data.size, 1))), it, converged
+    # out of rounds but nearly stationary (the last step gained < 0.01%): converged too
+    return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
 
 
 STAGES = (1500, 6000)   # covered pixels of the rounds before the ones on every pixel
@@ -506,7 +506,7 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
         out["verts"].append(placed)
         out["rms"].append(rms)
         out["it"].append(total)
-        out["ok"].append(ok or it < polish)
+        out["ok"].append(ok)
     return FitResult(np.array(out["pose"]), np.array(out["betas"]), np.array(out["scale"]),
                      np.array(out["trans"]), np.array(out["verts"]), np.array(out["rms"]),
                      np.array(out["it"]), np.array(out["ok"]))

@@ -18,7 +18,7 @@ from .uvmap import uv_to_pixel
 
 __all__ = ["LeastSquaresResampler", "resample_bilinear", "resample_densebody", "METHODS"]
 
-METHODS = ("lsq", "bilinear", "densebody")
+METHODS = ("lsq", "bilinear", "densebody", "smpl")
 
 EXACT_LAM = 1e-6   # relative lam for exact maps: only decides what the pixels leave free
 # lam for noisy maps: absolute lam' = NOISE_GAIN * (sigma / tau) ** 1.5, sigma the maps' noise

@@ -269,7 +269,7 @@ class UVTemplate:
         return encode(maps, table.mask, batch, encoding, value_range)
 
     def resample(self, maps, size: int = None, method: str = "lsq", lam: float = None,
-                 iterations: int = 1):
+                 iterations: int = 1, model=None):
         """Per-vertex positions (N, V, 3) (or (V, 3) for one map) from position maps.
 
         maps: metric maps (H, W, 3) / (N, H, W, 3) or :class:`posmap.EncodedMaps`.
@@ -281,6 +281,8 @@ class UVTemplate:
         predictions) get the smoothing that measured best for that noise (see
         :func:`resample.lam_for_noise`). ``iterations`` (lsq): rounds that carry the rest
         shape's local detail into vertices without data (needs ``rest_vertices``).
+        ``method="smpl"`` (needs ``model``): the vertices of the SMPL body fitted to the maps
+        (:func:`fit.fit_maps`, which also gives the parameters).
         """
         from . import resample as rs
         if isinstance(maps, EncodedMaps):
@@ -296,6 +298,11 @@ class UVTemplate:
                    self._resample_by_noise(m, size, iterations))
         elif method == "bilinear":
             out = rs.resample_bilinear(m, self.texcoords, self.vt_to_v, self.num_vertices)
+        elif method == "smpl":
+            if model is None:
+                raise ValueError("method 'smpl' needs the SMPL model: resample(..., model=m)")
+            from .fit import fit_maps
+            out = fit_maps(model, self, m, size).vertices
         elif method == "densebody":
             out = rs.resample_densebody(m, self.lookup(size).mask, self.texcoords, self.vt_to_v,
                                         self.num_vertices)
