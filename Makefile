@@ -7,7 +7,7 @@ VENV_NP2 := .venv-np2
 PY_NP2 := $(VENV_NP2)/bin/python
 DEMO_OUT ?= demo_output
 
-.PHONY: demo test test-core bench clean
+.PHONY: demo test test-core bench mutate clean
 
 $(VENV)/.ready: pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,5 +36,13 @@ test-core: $(VENV_NP2)/.ready
 bench: $(VENV)/.ready $(VENV_NP2)/.ready
 	$(PY) bench/run.py --out BENCHMARKS.md
 
+# Mutation testing of the NumPy core (mutmut; not part of `make test`): see tests/MUTATION.md
+mutate: $(VENV_NP2)/.ready
+	$(PY_NP2) -m pip install -q "mutmut==3.8.1"
+	rm -rf mutants
+	$(VENV_NP2)/bin/mutmut run || true
+	$(VENV_NP2)/bin/mutmut results --all true > mutation_results.txt || true
+	$(PY_NP2) tests/mutation_report.py mutation_results.txt
+
 clean:
-	rm -rf $(VENV) $(VENV_NP2) $(DEMO_OUT) .pytest_cache
+	rm -rf $(VENV) $(VENV_NP2) $(DEMO_OUT) .pytest_cache mutants mutation_results.txt

@@ -464,7 +464,60 @@ def dataset_section(body):
     return lines
 
 
-SECTIONS = {"dataset": dataset_section, "files": model_files_section, "lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
+def fit_section(body):
+    """SMPL fitted back to maps, beside lsq and DenseBody's resample on the same maps."""
+    from densebody_addon.core import fit, posmap, uvmap
+    from densebody_addon.core.lbs import rodrigues
+    model = body.model()
+    rng = np.random.default_rng(31)
+    n = 4
+    pose = rng.normal(size=(n, 72)) * 0.3
+    pose[:, :3] = rng.normal(size=(n, 3)) * 1.2
+    betas = rng.normal(size=(n, 10))
+    frames = model.forward(pose, betas, dtype=np.float64).vertices
+    lines = ["## SMPL fitted back to maps (`fit.fit_maps`), millimetres", "",
+             f"{n} posed and shaped frames of the real-size body (any heading), maps as in the "
+             "resample table; the fit starts from its built-in guess (lsq, Procrustes, joint "
+             "chain). Pose error: mean over joints of the angle between fitted and true local "
+             "rotations; betas: largest error of the 10.", "",
+             "| size | maps | fit mean | fit max | lsq mean | densebody mean | pose error (deg) | "
+             "betas error | s/map |", "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    floors = {}
+    for size in (128, 256, 512):
+        t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                             len(body.v_template), rest_vertices=body.v_template)
+        t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, size, 4, "extend"))
+        exact = np.ascontiguousarray(t.position_map(frames, size))
+        enc = t.position_map(frames, size, encoding="bbox")
+        noise = np.random.default_rng(size).normal(size=exact.shape)
+        variants = {"float": exact, "png16": enc.quantized(16), "png8": enc.quantized(8),
+                    "noise 2 mm": exact + 0.002 * noise, "noise 5 mm": exact + 0.005 * noise}
+        for name, maps in variants.items():
+            start = time.perf_counter()
+            res = fit.fit_maps(model, t, maps, size)
+            per_map = (time.perf_counter() - start) / n
+            err = np.linalg.norm(res.vertices - frames, axis=2) * 1000
+            lsq = np.linalg.norm(t.resample(maps, size) - frames, axis=2).mean() * 1000
+            dense = np.linalg.norm(t.resample(maps, size, method="densebody") - frames,
+                                   axis=2).mean() * 1000
+            ra, rb = rodrigues(res.pose.reshape(-1, 3)), rodrigues(pose.reshape(-1, 3))
+            angle = np.degrees(np.arccos(np.clip(
+                (np.einsum("jab,jab->j", ra, rb) - 1) / 2, -1, 1))).mean()
+            lines.append(f"| {size} | {name} | {err.mean():.3f} | {err.max():.2f} | {lsq:.3f} | "
+                         f"{dense:.1f} | {angle:.3f} | {np.abs(res.betas - betas).max():.3f} | "
+                         f"{per_map:.2f} |")
+            floors[(size, name)] = (err.mean(), per_map)
+    e5, t5 = floors[(256, "noise 5 mm")]
+    e8, _ = floors[(256, "png8")]
+    lines += ["", f"Goals at 256: 5 mm noise <= 1 mm mean ({e5:.2f}: "
+              f"{'met' if e5 <= 1 else 'NOT met'}); png8 <= 0.5 mm ({e8:.2f}: "
+              f"{'met' if e8 <= 0.5 else 'NOT met'}); >= 10 maps/s ({1 / t5:.1f} maps/s, one "
+              f"process: {'met' if 1 / t5 >= 10 else 'NOT met'}); one map under a second "
+              f"({t5:.2f} s: {'met' if t5 < 1 else 'NOT met'})."]
+    return lines
+
+
+SECTIONS = {"dataset": dataset_section, "fit": fit_section, "files": model_files_section, "lbs": lbs_section, "template": template_section, "maps": maps_speed_section,
             "accuracy": accuracy_section}
 
 

@@ -16,6 +16,8 @@ Shapes: V vertices, J joints (24), B betas used (10), P = 3J + B + scale (1 or 3
 """
 from __future__ import annotations
 
+import copy
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -298,11 +300,13 @@ class _PixelData:
                 + b[:, 2, None] * x[c[:, 2]])
 
     def bind(self, flat_map, robust):
-        self.target = flat_map[self.pixel]
-        self.robust = robust
-        self.size = self.target.size
-        self.energy = float(np.sum(self.target * self.target))
-        return self
+        """A view of these pixels holding one map's values (maps are fitted on threads)."""
+        bound = copy.copy(self)
+        bound.target = flat_map[self.pixel]
+        bound.robust = robust
+        bound.size = bound.target.size
+        bound.energy = float(np.sum(bound.target * bound.target))
+        return bound
 
     def evaluate(self, placed):
         """(loss, state) of placed vertices (V', 3): squared or Huber residuals of the pixels."""
@@ -354,10 +358,11 @@ class _NormalData:
         self.body = body
 
     def bind(self, flat_map, robust):
-        self.target = flat_map[self.pixel]
-        self.energy = float(np.sum(self.target * self.target))
-        self.size = self.target.size
-        return self
+        bound = copy.copy(self)
+        bound.target = flat_map[self.pixel]
+        bound.energy = float(np.sum(bound.target * bound.target))
+        bound.size = bound.target.size
+        return bound
 
     def evaluate(self, placed):
         r = self.rows @ placed - self.target
@@ -442,7 +447,8 @@ STAGES = (1500, 6000)   # covered pixels of the rounds before the ones on every 
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, stages=STAGES, max_iter=40, polish=2, init=None, tol=1e-9):
+             num_betas=10, stages=STAGES, max_iter=40, polish=2, init=None, tol=1e-9,
+             threads=None):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
     maps: (N, S, S, 3) metric maps (any units: image pixels, metres, ...) or
@@ -452,6 +458,7 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     ``stages``: covered pixels (spread over the layout) of the first rounds, after which up to
     ``polish`` rounds use them all. ``init``: (pose (N, 72), betas (N, B), scale, translation)
     to start from instead of the built-in guess (lsq resample, Procrustes, joint chain).
+    ``threads``: maps fitted at once (default: the cores).
     Returns a :class:`FitResult`; ``vertices`` are X = scale * V(pose, betas) + translation.
     """
     from .posmap import EncodedMaps
@@ -482,7 +489,7 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
         from . import resample as rs
         guess = template.resample(m.astype(np.float32), size, method="lsq")
         known = template._least_squares(size, rs.EXACT_LAM).determined
-    for k in range(n):
+    def one(k):
         flat = m[k].reshape(-1, 3)
         if init is None:
             pose0, s0, t0 = initial_guess(body, guess[k], known)
@@ -497,6 +504,17 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
             params, rms, it, ok = _lm(data.bind(flat, robust), params, per_axis_scale,
                                       iters, tol)
             total += it
+        return params, rms, total, ok
+
+    workers = min(n, os.cpu_count() or 1) if threads is None else max(1, int(threads))
+    if workers > 1:
+        # NumPy's products and scipy's sparse ones release the GIL: maps on threads
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(workers) as pool:
+            results = list(pool.map(one, range(n)))
+    else:
+        results = [one(k) for k in range(n)]
+    for params, rms, total, ok in results:
         placed, _ = _placed_jacobian(body, params, per_axis_scale, with_jacobian=False)
         out["pose"].append(params[:3 * nj])
         out["betas"].append(params[3 * nj:3 * nj + nb])

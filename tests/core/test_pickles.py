@@ -238,3 +238,78 @@ def test_python3_bytes_through_codecs_encode_load(small_body, tmp_path):
     raw = fx.py3_protocol2({"x": np.arange(5.0)})
     assert b"_codecs\nencode" in raw
     np.testing.assert_array_equal(pickles.loads(raw)["x"], np.arange(5.0))
+
+
+# ---- what mutation testing found untested (tests/MUTATION.md) ---------------------------------
+def test_a_chumpy_state_without_x_is_refused():
+    raw = fx.py2_protocol0({"v": fx.Py2Object("chumpy.ch", "Ch", {"_itr": None})})
+    with pytest.raises(pickle.UnpicklingError, match="no 'x' array"):
+        pickles.loads(raw, "m.pkl")
+
+
+def test_new_scipy_sparse_state_without_format_keeps_its_class(rng):
+    """scipy >= 1.x no longer stores 'format': the class says csr; 'shape' spelt either way."""
+    dense = np.where(rng.random((4, 6)) < 0.5, rng.normal(size=(4, 6)), 0.0).astype(np.float32)
+    state = fx.csc_state(dense.T, old_scipy=False)       # csc of the transpose = csr buffers
+    state["shape"] = state.pop("_shape")[::-1]
+    state["data"] = state["data"].astype(np.float32)
+    raw = fx.py2_protocol0({"m": fx.Py2Object("scipy.sparse.csr", "csr_matrix", state)})
+    back = pickles.loads(raw)["m"]
+    np.testing.assert_array_equal(back, dense)
+    assert back.dtype == np.float32                       # the data's dtype is kept
+
+
+def test_reconstructor_of_a_class_that_is_no_stand_in_is_refused():
+    raw = (b"ccopy_reg\n_reconstructor\n(cnumpy\ndtype\nc__builtin__\nobject\nNtR.")
+    with pytest.raises(pickles.UnsafePickleError, match="_reconstructor"):
+        pickles.loads(raw)
+
+
+def test_python3_protocol_0_names_copyreg(small_body):
+    """Python 3's protocol 0 without fix_imports names copyreg._reconstructor and builtins."""
+    import copyreg
+    class Ch:   # noqa: E306 - a class of chumpy's path, pickled by Python 3 itself
+        pass
+    Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
+    obj = Ch.__new__(Ch)
+    obj.__dict__.update({"x": np.arange(3.0), "_dirty_vars": {"x"}})
+    import types
+    mods = {"chumpy": types.ModuleType("chumpy"), "chumpy.ch": types.ModuleType("chumpy.ch")}
+    mods["chumpy.ch"].Ch = Ch
+    saved = {k: sys.modules.get(k) for k in mods}
+    sys.modules.update(mods)
+    try:
+        raw = pickle.dumps(obj, protocol=0, fix_imports=False)
+    finally:
+        for k, v in saved.items():
+            sys.modules.pop(k) if v is None else sys.modules.__setitem__(k, v)
+    assert b"copyreg\n_reconstructor" in raw and b"builtins\nset" in raw
+    assert copyreg   # (the module the pickle names)
+    np.testing.assert_array_equal(pickles.loads(raw), np.arange(3.0))
+
+
+def test_codecs_encode_only_for_latin1():
+    raw = b"c_codecs\nencode\n(Vabc\nVutf-8\ntR."
+    with pytest.raises(pickles.UnsafePickleError, match="latin1"):
+        pickles.loads(raw)
+    assert pickles.loads(b"c_codecs\nencode\n(Vabc\nVlatin-1\ntR.") == b"abc"
+
+
+def test_garbage_says_it_is_not_a_pickle():
+    with pytest.raises(pickle.UnpicklingError, match="x.pkl: not a readable pickle"):
+        pickles.loads(b"\x80\x02}q\x00(X", "x.pkl")
+
+
+@pytest.mark.parametrize("text", ["a" * 200, "b" * 255, "c" * 256, "d" * 70000, "grün"])
+def test_dump_py2_strings_of_every_length_round_trip(tmp_path, text):
+    path = tmp_path / "s.pkl"
+    pickles.dump_py2({"s": text, text: 1}, path)
+    back = pickles.load(path)
+    assert back["s"] == text and back[text] == 1
+
+
+def test_numpy_dtype_classes_load():
+    if not hasattr(np, "dtypes"):
+        pytest.skip("NumPy without numpy.dtypes")
+    raw = pickle.dumps(np.dtypes.Float64DType, protocol=2)
+    assert pickles.loads(raw) is np.dtypes.Float64DType
