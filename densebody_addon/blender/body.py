@@ -100,10 +100,11 @@ def show_image(obj, image) -> None:
         obj.data.materials.append(mat)
 
 
-def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq"):
+def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq", model=None):
     """A mesh from a position map file (PNG / EXR / .npy): resampled to vertices through the
-    template, in metres when the file's ``.json`` decode parameters are beside it, in the map's
-    own units otherwise. Returns ``(object, had decode parameters)``."""
+    template (``method="smpl"``: the SMPL body of ``model`` fitted to the map), in metres when
+    the file's ``.json`` decode parameters are beside it, in the map's own units otherwise.
+    Returns ``(object, had decode parameters)``."""
     path = os.fspath(path)
     rgb = images.load_image(path)
     size = rgb.shape[0]
@@ -112,7 +113,7 @@ def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq"):
     mask = template.lookup(size).mask
     decoded = os.path.isfile(path + ".json")
     maps = images.load_position_map(path, mask, rgb) if decoded else rgb[None]
-    vertices = template.resample(maps, size, method)[0]
+    vertices = template.resample(maps, size, method, model=model)[0]
     obj = template_mesh(os.path.splitext(os.path.basename(path))[0], template, vertices)
     image = bpy.data.images.load(path, check_existing=False)
     image.colorspace_settings.name = "Non-Color"

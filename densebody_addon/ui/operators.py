@@ -74,7 +74,9 @@ class DENSEBODY_OT_mesh_from_map(bpy.types.Operator):
     method: EnumProperty(name="Resample", default="lsq", items=[
         ("lsq", "Least squares", "Exact where the pixels determine a vertex"),
         ("bilinear", "Bilinear", "Sample at each UV vertex (DecoMR)"),
-        ("densebody", "DenseBody", "The seed note's neighbouring pixels")])
+        ("densebody", "DenseBody", "The seed note's neighbouring pixels"),
+        ("smpl", "SMPL fit", "The SMPL body (of the scene's model file) fitted to the map: "
+         "noise averaged away, an SMPL mesh by construction")])
 
     @classmethod
     def poll(cls, context):
@@ -86,9 +88,16 @@ class DENSEBODY_OT_mesh_from_map(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            template = body.load_template(context.scene.densebody.template_path)
+            settings = context.scene.densebody
+            template = body.load_template(settings.template_path)
+            model = None
+            if self.method == "smpl":
+                if not settings.model_path:
+                    raise ValueError("the SMPL fit needs the model file: choose it in the Body "
+                                     "panel")
+                model = body.load_model(bpy.path.abspath(settings.model_path))
             obj, decoded = body.mesh_from_map(bpy.path.abspath(self.filepath), template,
-                                              self.method)
+                                              self.method, model)
         except USER_ERRORS as err:
             self.report({"ERROR"}, _message(err))
             return {"CANCELLED"}

@@ -215,3 +215,22 @@ def test_mesh_from_a_map_file_comes_back_in_metres(addon, files, small_body, sma
     assert np.median(np.linalg.norm(unit - normalised, axis=1)) < 1e-2
     with pytest.raises(RuntimeError, match="no such file"):
         bpy.ops.densebody.mesh_from_map(filepath=str(tmp_path / "none.png"))
+
+
+def test_mesh_from_map_with_the_smpl_fit(addon, files, small_model, tmp_path):
+    t = files[2]
+    rng = np.random.default_rng(9)
+    verts = small_model.forward(rng.normal(size=72) * 0.3, rng.normal(size=10),
+                                dtype=np.float64).vertices[0]
+    path = tmp_path / "pred.npy"
+    np.save(path, t.position_map(verts, SIZE) + rng.normal(size=(SIZE, SIZE, 3)) * 0.004)
+    settings = bpy.context.scene.densebody
+    settings.template_path = str(files[1])
+    settings.model_path = ""
+    with pytest.raises(RuntimeError, match="needs the model file"):
+        bpy.ops.densebody.mesh_from_map(filepath=str(path), method="smpl")
+    settings.model_path = str(files[0])
+    assert bpy.ops.densebody.mesh_from_map(filepath=str(path), method="smpl") == {"FINISHED"}
+    fitted = body.vertices_of(bpy.context.active_object)
+    assert np.linalg.norm(fitted - verts, axis=1).mean() < 0.6 * np.linalg.norm(
+        t.resample(np.load(path)[None].astype(np.float32), SIZE)[0] - verts, axis=1).mean()
