@@ -22,6 +22,26 @@ def _format_of(path):
     return ext
 
 
+def _data_output_scene(file_format: str, depth: str):
+    """The scene set to write data, not pictures: RGB of ``file_format`` at ``depth`` bits,
+    no view transform, look or exposure (values reach the file as they are)."""
+    scene = bpy.context.scene
+    settings = scene.render.image_settings
+    settings.file_format = file_format
+    settings.color_mode = "RGB"
+    settings.color_depth = depth
+    if file_format == "OPEN_EXR":
+        settings.exr_codec = "ZIP"
+    if hasattr(settings, "color_management"):
+        settings.color_management = "FOLLOW_SCENE"
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    scene.display_settings.display_device = "sRGB"
+    return scene
+
+
 def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
     """Write rgb (H, W, 3); PNG values must be in [0, 1] (``bits`` 8 or 16); EXR is float32.
 
@@ -38,20 +58,7 @@ def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
     if ext == ".png" and bits not in (8, 16):
         raise ValueError(f"PNG bit depth must be 8 or 16, not {bits}")
     img = image_from_array("densebody_map", rgb, float_buffer=not (ext == ".png" and bits == 8))
-    scene = bpy.context.scene
-    settings = scene.render.image_settings
-    settings.file_format = FORMATS[ext]
-    settings.color_mode = "RGB"
-    settings.color_depth = str(bits) if ext == ".png" else "32"
-    if ext == ".exr":
-        settings.exr_codec = "ZIP"
-    if hasattr(settings, "color_management"):
-        settings.color_management = "FOLLOW_SCENE"
-    scene.view_settings.view_transform = "Standard"
-    scene.view_settings.look = "None"
-    scene.view_settings.exposure = 0.0
-    scene.view_settings.gamma = 1.0
-    scene.display_settings.display_device = "sRGB"
+    scene = _data_output_scene(FORMATS[ext], str(bits) if ext == ".png" else "32")
     try:
         img.save_render(tmp, scene=scene)
     finally:
@@ -162,21 +169,8 @@ class MapWriter:
         self.size, self.fmt = int(size), fmt
         self._image = None
         if fmt in ("png8", "png16", "exr"):
-            scene = bpy.context.scene
-            settings = scene.render.image_settings
-            settings.file_format = "PNG" if fmt.startswith("png") else "OPEN_EXR"
-            settings.color_mode = "RGB"
-            settings.color_depth = {"png8": "8", "png16": "16", "exr": "32"}[fmt]
-            if fmt == "exr":
-                settings.exr_codec = "ZIP"
-            if hasattr(settings, "color_management"):
-                settings.color_management = "FOLLOW_SCENE"
-            scene.view_settings.view_transform = "Standard"
-            scene.view_settings.look = "None"
-            scene.view_settings.exposure = 0.0
-            scene.view_settings.gamma = 1.0
-            scene.display_settings.display_device = "sRGB"
-            self._scene = scene
+            self._scene = _data_output_scene("PNG" if fmt.startswith("png") else "OPEN_EXR",
+                                             {"png8": "8", "png16": "16", "exr": "32"}[fmt])
             self._image = bpy.data.images.new("densebody_map_writer", self.size, self.size,
                                               alpha=False, float_buffer=fmt != "png8")
             self._image.colorspace_settings.name = "Non-Color"
