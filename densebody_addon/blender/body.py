@@ -119,3 +119,32 @@ def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq", model=N
     image.colorspace_settings.name = "Non-Color"
     show_image(obj, image)
     return obj, decoded
+
+
+def show_colours(obj, name, colours, domain="POINT"):
+    """A colour attribute ``name`` from (K, 3) colours (per vertex, or per triangle corner with
+    ``domain="CORNER"``), made the one the viewport shows (Solid > Color > Attribute)."""
+    bake.set_color_attribute(obj, name, colours, domain)
+    mesh = obj.data
+    if hasattr(mesh, "color_attributes"):
+        attr = mesh.color_attributes.get(name)
+        if attr is not None:
+            mesh.color_attributes.active_color = attr
+            if hasattr(mesh.color_attributes, "render_color_index"):
+                mesh.color_attributes.render_color_index = \
+                    list(mesh.color_attributes).index(attr)
+    for area in getattr(bpy.context.screen, "areas", []) if bpy.context.screen else []:
+        if area.type == "VIEW_3D":
+            for space in area.spaces:
+                if space.type == "VIEW_3D":
+                    space.shading.type = "SOLID"
+                    space.shading.color_type = "VERTEX"
+    mesh.update()
+
+
+def colour_attribute(obj, name) -> np.ndarray:
+    """(K, 3) the values of a colour attribute (for the tests and the panel)."""
+    attr = obj.data.attributes[name]
+    rgba = np.empty(len(attr.data) * 4, np.float32)
+    attr.data.foreach_get("color", rgba)
+    return rgba.reshape(-1, 4)[:, :3]

@@ -2,8 +2,8 @@
 
 
 def _modules():
-    from . import operators, panels, properties
-    return [properties, operators, panels]
+    from . import dataset_view, operators, panels, properties
+    return [properties, operators, dataset_view, panels]
 
 
 def register():

@@ -7,7 +7,9 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..blender import body
+import os
+
+from ..blender import bake, body
 from .properties import evaluate
 
 # what a bad or unsafe file or a missing lookup size raises: reported, nothing half-made
@@ -175,7 +177,163 @@ class DENSEBODY_OT_show_position_map(BodyOperator, bpy.types.Operator):
                               f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m")
 
 
-CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
-           DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map)
+class DENSEBODY_OT_import_smpl_fbx(bpy.types.Operator):
+    """Import the official SMPL FBX (or an OBJ / .blend of the body) with Blender's importer,
+    check it against the scene's model file and make its UV template (saved beside the file)"""
+    bl_idname = "densebody.import_smpl_fbx"
+    bl_label = "Import SMPL FBX"
+    bl_options = {"REGISTER", "UNDO"}
 
-register, unregister = bpy.utils.register_classes_factory(CLASSES)
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.fbx;*.obj;*.blend", options={"HIDDEN"})
+    uv_layer: StringProperty(name="UV layer", description="The mesh's UV layer to use "
+                                                          "(empty: the active one)")
+    size: IntProperty(name="Lookup size", default=256, min=16, max=4096,
+                      description="Size of the map lookup baked into the template")
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode == "OBJECT"
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        import json
+        import os
+        from ..blender import bake, template as template_mod
+        settings = context.scene.densebody
+        path = bpy.path.abspath(self.filepath)
+        model = bpy.path.abspath(settings.model_path) if settings.model_path else None
+        before = set(bpy.data.objects)
+        try:
+            tpl, report = template_mod.template_from_file(path, model,
+                                                          uv_layer=self.uv_layer or None)
+            tpl.add_lookup(bake.bake_lookup(tpl, self.size, margin=4))
+            out = os.path.splitext(path)[0] + "_uv_template.npz"
+            tpl.save(out)
+        except USER_ERRORS as err:
+            for obj in set(bpy.data.objects) - before:   # nothing half-imported stays
+                bpy.data.objects.remove(obj)
+            self.report({"ERROR"}, _message(err))
+            return {"CANCELLED"}
+        mesh = report["mesh"]
+        lines = [f"{os.path.basename(path)}: mesh '{mesh['object']}', {mesh['vertices']} "
+                 f"vertices, {mesh['polygons']} polygons {mesh['polygon_sizes']}",
+                 f"UV layer '{mesh['uv_layer']}' of {mesh['uv_layers']}; "
+                 f"{mesh['shape_keys']} shape keys, {mesh['bones']} bones"]
+        warnings = []
+        if "model_fit" in report:
+            fit = report["model_fit"]
+            lines.append(f"fit to the model: scale {fit['scale']:.4g}, residual "
+                         f"{fit['residual_max']:.2e} m")
+        else:
+            warnings.append("no model file chosen: vertex order not checked, fans from the "
+                            "first corner")
+        rep = report["template"]
+        lines.append(f"template: {rep['uv_vertices']} UV vertices, {rep['seam_vertices']} "
+                     f"seam vertices, {rep['charts']} charts -> {os.path.basename(out)}")
+        for key in ("flipped_uv_triangles", "overlapping_uv_triangles",
+                    "uvs_outside_unit_square"):
+            if rep[key]:
+                warnings.append(f"{rep[key]} {key.replace('_', ' ')}")
+        settings.import_report = json.dumps({"lines": lines, "warnings": warnings})
+        settings.template_path = out
+        for w in warnings:
+            self.report({"WARNING"}, w)
+        self.report({"INFO"}, lines[0])
+        return {"FINISHED"}
+
+
+class TemplateBodyOperator(BodyOperator):
+    @classmethod
+    def poll(cls, context):
+        obj = active_body(context)
+        return obj is not None and bool(obj.densebody.template_path)
+
+
+class DENSEBODY_OT_show_seams(TemplateBodyOperator, bpy.types.Operator):
+    """Colour the body by its UV layout: vertices by how many UV vertices they own (grey 1,
+    orange 2, red 3+), or triangles by UV chart"""
+    bl_idname = "densebody.show_seams"
+    bl_label = "Show Seams"
+
+    what: EnumProperty(name="Show", default="seams", items=[
+        ("seams", "Seams", "Vertices by UV vertex count"),
+        ("charts", "Charts", "Triangles by UV chart")])
+
+    def run(self, context, obj):
+        from ..core import inspect
+        template = body.load_template(obj.densebody.template_path)
+        if self.what == "seams":
+            body.show_colours(obj, "DenseBody seams", inspect.seam_colours(template), "POINT")
+            counts = inspect.seam_counts(template)
+            self.report({"INFO"}, f"{int(np.sum(counts == 2))} vertices on 2 UV vertices, "
+                                  f"{int(np.sum(counts >= 3))} on 3 or more")
+        else:
+            per_face = inspect.chart_colours(template)
+            body.show_colours(obj, "DenseBody charts", np.repeat(per_face, 3, axis=0),
+                              "CORNER")
+
+
+class DENSEBODY_OT_resample_check(TemplateBodyOperator, bpy.types.Operator):
+    """For the body as posed: its UV position map, resampled back to vertices; the error per
+    vertex as a heat map on the body (blue 0 .. red at the top of the range)"""
+    bl_idname = "densebody.resample_check"
+    bl_label = "Resample Check"
+
+    method: EnumProperty(name="Resample", default="lsq", items=[
+        ("lsq", "Least squares", ""), ("bilinear", "Bilinear", ""),
+        ("densebody", "DenseBody", ""), ("smpl", "SMPL fit", "")])
+    map_file: StringProperty(name="Map file", subtype="FILE_PATH",
+                             description="A map file (e.g. a network's prediction, with its "
+                                         ".json) to check against the body instead of its own map")
+
+    def run(self, context, obj):
+        import json
+        from ..blender import images
+        from ..core import inspect
+        size = context.scene.densebody.map_size
+        template = body.load_template(obj.densebody.template_path)
+        model = body.load_model(obj.densebody.model_path) if self.method == "smpl" else None
+        maps = None
+        if self.map_file:
+            path = bpy.path.abspath(self.map_file)
+            rgb = images.load_image(path)
+            maps = (images.load_position_map(path, template.mask(rgb.shape[0]), rgb).decode()[0]
+                    if os.path.isfile(path + ".json") else rgb)
+            size = rgb.shape[0]
+        result = inspect.resample_error(template, body.vertices_of(obj), size, self.method,
+                                        model, maps)
+        err_mm = result["error"] * 1000
+        top = max(1.0, float(np.percentile(err_mm, 99)))
+        body.show_colours(obj, "DenseBody resample error", inspect.heat_colours(err_mm, 0, top))
+        bake.set_float_attribute(obj, "densebody_error_mm", err_mm, "POINT")
+        report = {"method": self.method, "size": size, "mean_mm": result["mean"] * 1000,
+                  "max_mm": result["max"] * 1000, "under_1mm": result["under_1mm"],
+                  "range_mm": [0.0, top]}
+        obj.densebody.check_report = json.dumps(report)
+        self.report({"INFO"}, f"{self.method} at {size}: mean {report['mean_mm']:.3f} mm, max "
+                              f"{report['max_mm']:.2f} mm, {report['under_1mm']:.0%} under 1 mm")
+
+
+def _import_menu(self, context):
+    self.layout.operator(DENSEBODY_OT_import_smpl_fbx.bl_idname, text="SMPL FBX (.fbx)")
+
+
+CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
+           DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map, DENSEBODY_OT_import_smpl_fbx,
+           DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check)
+
+_register, _unregister = bpy.utils.register_classes_factory(CLASSES)
+
+
+def register():
+    _register()
+    bpy.types.TOPBAR_MT_file_import.append(_import_menu)
+
+
+def unregister():
+    bpy.types.TOPBAR_MT_file_import.remove(_import_menu)
+    _unregister()

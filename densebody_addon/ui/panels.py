@@ -1,6 +1,8 @@
 """The sidebar tab (View3D > Sidebar > DenseBody)."""
 from __future__ import annotations
 
+import json
+
 import bpy
 
 from .operators import active_body
@@ -28,8 +30,16 @@ class VIEW3D_PT_densebody_body(DenseBodyPanel, bpy.types.Panel):
         settings = context.scene.densebody
         layout.prop(settings, "model_path")
         layout.prop(settings, "template_path")
+        layout.operator("densebody.import_smpl_fbx", icon="IMPORT")
         layout.operator("densebody.add_body", icon="OUTLINER_OB_ARMATURE")
         layout.operator("densebody.mesh_from_map", icon="IMAGE_DATA")
+        if settings.import_report:
+            box = layout.box()
+            report = json.loads(settings.import_report)
+            for line in report["lines"]:
+                box.label(text=line)
+            for line in report["warnings"]:
+                box.label(text=line, icon="ERROR")
 
 
 class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):
@@ -65,7 +75,50 @@ class VIEW3D_PT_densebody_map(BodyPanel, bpy.types.Panel):
         layout.label(text="Solid view: Color > Texture")
 
 
-CLASSES = (VIEW3D_PT_densebody_body, VIEW3D_PT_densebody_pose, VIEW3D_PT_densebody_map)
+class VIEW3D_PT_densebody_inspect(BodyPanel, bpy.types.Panel):
+    bl_label = "Inspect UV Layout"
+
+    def draw(self, context):
+        layout = self.layout
+        obj = active_body(context)
+        if not obj.densebody.template_path:
+            layout.label(text="This body was added without a UV template", icon="INFO")
+            return
+        row = layout.row(align=True)
+        row.operator("densebody.show_seams", text="Seams").what = "seams"
+        row.operator("densebody.show_seams", text="Charts").what = "charts"
+        layout.operator("densebody.resample_check", icon="MOD_PHYSICS")
+        if obj.densebody.check_report:
+            r = json.loads(obj.densebody.check_report)
+            box = layout.box()
+            box.label(text=f"{r['method']} at {r['size']}: mean {r['mean_mm']:.3f} mm")
+            box.label(text=f"max {r['max_mm']:.2f} mm, {r['under_1mm']:.0%} under 1 mm")
+            box.label(text=f"colours: blue 0 .. red {r['range_mm'][1]:.1f} mm")
+
+
+class VIEW3D_PT_densebody_dataset(BodyPanel, bpy.types.Panel):
+    bl_label = "Dataset Frames"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.densebody
+        layout.prop(settings, "annot_path")
+        row = layout.row(align=True)
+        row.prop(settings, "annot_row")
+        row.prop(settings, "follow_timeline", text="", icon="TIME")
+        if settings.annot_info:
+            info = json.loads(settings.annot_info)
+            box = layout.box()
+            if "imagename" in info:
+                box.label(text=f"{info['imagename']} ({info['row']} of {info['rows']})")
+            if info.get("joint_error_mm") is not None:
+                box.label(text=f"LSP joints vs gt3d: {info['joint_error_mm']:.1f} mm")
+            if "error" in info:
+                box.label(text=info["error"], icon="ERROR")
+
+
+CLASSES = (VIEW3D_PT_densebody_body, VIEW3D_PT_densebody_pose, VIEW3D_PT_densebody_map,
+           VIEW3D_PT_densebody_inspect, VIEW3D_PT_densebody_dataset)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

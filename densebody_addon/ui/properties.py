@@ -41,6 +41,17 @@ def _set_joint_rotation(settings, value):
     settings.pose = pose          # one assignment: one re-evaluation
 
 
+def _on_row(settings, context):
+    from . import dataset_view
+    dataset_view.show_row(context, settings)
+
+
+def _on_follow(settings, context):
+    if settings.follow_timeline:
+        from . import dataset_view
+        dataset_view.follow_frame(context.scene)
+
+
 class DenseBodySceneSettings(bpy.types.PropertyGroup):
     model_path: StringProperty(
         name="Model", subtype="FILE_PATH",
@@ -51,6 +62,17 @@ class DenseBodySceneSettings(bpy.types.PropertyGroup):
     map_size: IntProperty(name="Map size", default=256, min=8, max=4096,
                           description="Side of the UV position map, in pixels (a size the "
                                       "template has a lookup for)")
+    import_report: StringProperty(options={"HIDDEN"})
+    annot_path: StringProperty(
+        name="annot.h5", subtype="FILE_PATH", update=_on_row,
+        description="Human3.6M-style annotation (HMR's annot.h5) whose rows pose the body")
+    annot_row: IntProperty(name="Row", default=0, min=0, update=_on_row,
+                           description="Row of the annotation shown on the active body")
+    follow_timeline: BoolProperty(
+        name="Follow timeline", default=False, update=_on_follow,
+        description="The scene frame picks the row (row = frame - start frame): scrub and "
+                    "play the dataset like an animation")
+    annot_info: StringProperty(options={"HIDDEN"})
 
 
 class DenseBodyBodySettings(bpy.types.PropertyGroup):
@@ -63,6 +85,7 @@ class DenseBodyBodySettings(bpy.types.PropertyGroup):
     pose: FloatVectorProperty(name="Pose", size=(len(JOINT_NAMES), 3), update=_on_change,
                               description="Axis-angle rotation of each joint (radians)")
     joint: EnumProperty(name="Joint", items=[(n, n, "") for n in JOINT_NAMES])
+    check_report: StringProperty(options={"HIDDEN"})
     joint_rotation: FloatVectorProperty(
         name="Rotation", size=3, subtype="XYZ", get=_get_joint_rotation,
         set=_set_joint_rotation, soft_min=-3.1416, soft_max=3.1416,

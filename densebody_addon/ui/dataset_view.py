@@ -1,0 +1,120 @@
+"""Frames of an annot.h5 on the active body: the row's pose and shape, its 14 gt3d joints as
+empties placed on the body, the joint error; the scene frame can pick the row, so Blender's
+timeline scrubs and plays the dataset."""
+from __future__ import annotations
+
+import functools
+import json
+import os
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from ..blender import body
+from ..core import align, annot
+from ..core.smpl import LSP_NAMES
+from .operators import active_body
+
+GT_COLLECTION = "DenseBody gt3d"
+
+
+@functools.lru_cache(maxsize=2)
+def _annot(path, stamp):
+    return annot.open_annot(path)
+
+
+def open_annot(path):
+    path = os.path.abspath(bpy.path.abspath(path))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file (expected an annot.h5)")
+    return _annot(path, os.stat(path).st_mtime_ns)
+
+
+def row_data(settings):
+    data = open_annot(settings.annot_path)
+    row = min(settings.annot_row, len(data) - 1)
+    return data, row, data.rows(row, row + 1)
+
+
+def show_row(context, settings):
+    """Pose and shape the active body from the chosen row; place the gt3d joints beside it."""
+    obj = active_body(context)
+    if obj is None or not settings.annot_path:
+        return
+    try:
+        data, row, rows = row_data(settings)
+    except (OSError, ValueError) as err:
+        settings.annot_info = json.dumps({"error": str(err)})
+        return
+    info = {"row": row, "rows": len(data), "imagename": rows["imagename"][0]}
+    if not rows["valid"][0]:
+        info["error"] = "this row holds NaN/inf values (the dataset job skips it)"
+        settings.annot_info = json.dumps(info)
+        return
+    props = obj.densebody
+    props.is_body = False                           # one evaluation for pose and shape
+    props.pose = rows["pose"][0].reshape(-1, 3).tolist()
+    props.betas = list(rows["shape"][0][:len(props.betas)]) + [0.0] * max(
+        0, len(props.betas) - rows["shape"].shape[1])
+    props.is_body = True
+    from .properties import evaluate
+    verts = evaluate(props)
+    model = body.load_model(props.model_path)
+    try:
+        lsp = model.regress(verts, "lsp")
+    except KeyError:
+        info["joint_error_mm"] = None
+    else:
+        # gt3d onto the body: rotation and translation of DenseBody's alignment, inverted
+        rot, _, _, centre, _ = align.align_to_image(lsp[None], rows["gt3d"], rows["gt2d"])
+        g = rows["gt3d"][0]
+        placed = (g - g.mean(0)) @ rot[0].T + centre[0]
+        info["joint_error_mm"] = float(np.linalg.norm(placed - lsp, axis=1).mean() * 1000)
+        _place_empties(context, placed)
+    settings.annot_info = json.dumps(info)
+
+
+def _place_empties(context, points):
+    from ..blender import scene
+    coll = bpy.data.collections.get(GT_COLLECTION)
+    if coll is None:
+        coll = bpy.data.collections.new(GT_COLLECTION)
+        context.scene.collection.children.link(coll)
+    world = scene.to_blender(points)
+    for name, p in zip(LSP_NAMES, world):
+        key = f"gt3d {name}"
+        empty = bpy.data.objects.get(key)
+        if empty is None:
+            empty = bpy.data.objects.new(key, None)
+            empty.empty_display_type = "SPHERE"
+            empty.empty_display_size = 0.02
+            coll.objects.link(empty)
+        empty.location = tuple(float(x) for x in p)
+
+
+def follow_frame(scene):
+    settings = scene.densebody
+    row = max(0, scene.frame_current - scene.frame_start)
+    if settings.annot_row != row:
+        settings.annot_row = row          # its update shows the row
+    else:
+        show_row(bpy.context, settings)
+
+
+@persistent
+def _on_frame_change(scene, *_):
+    if getattr(scene, "densebody", None) is not None and scene.densebody.follow_timeline \
+            and scene.densebody.annot_path:
+        follow_frame(scene)
+
+
+def register():
+    if _on_frame_change not in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.append(_on_frame_change)
+
+
+def unregister():
+    while _on_frame_change in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.remove(_on_frame_change)
+    _annot.cache_clear()

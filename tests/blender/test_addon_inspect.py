@@ -1,0 +1,125 @@
+"""The add-on's inspection tools: FBX import, seams and charts, resample error, dataset rows."""
+import json
+
+import numpy as np
+import pytest
+
+import bpy
+import densebody_addon
+from densebody_addon.blender import body
+from densebody_addon.core import uvmap
+
+from .conftest import permuted_body  # noqa: F401  (fixtures of the package)
+
+
+@pytest.fixture
+def addon():
+    densebody_addon.register()
+    yield
+    densebody_addon.unregister()
+
+
+def _body_from(model, template):
+    settings = bpy.context.scene.densebody
+    settings.model_path, settings.template_path = str(model), str(template)
+    assert bpy.ops.densebody.add_body() == {"FINISHED"}
+    return bpy.context.active_object
+
+
+def test_import_fbx_makes_the_template_and_reports(addon, small_fbx, small_body, tmp_path):
+    import shutil
+    fbx = tmp_path / "basicModel_m_lbs_10_207_0_v1.0.2.fbx"
+    shutil.copy(small_fbx[0], fbx)
+    settings = bpy.context.scene.densebody
+    settings.model_path = str(small_fbx[1])
+    assert bpy.ops.densebody.import_smpl_fbx(filepath=str(fbx), size=64) == {"FINISHED"}
+    out = tmp_path / "basicModel_m_lbs_10_207_0_v1.0.2_uv_template.npz"
+    assert settings.template_path == str(out)
+    tpl = uvmap.UVTemplate.load(out)
+    np.testing.assert_array_equal(tpl.faces, small_body.faces)
+    np.testing.assert_array_equal(tpl.texcoords, small_body.texcoords)
+    assert sorted(tpl.lookups) == [64] and tpl.meta["rest_frame"] == "model"
+    report = json.loads(settings.import_report)
+    assert "m_avg" in report["lines"][0] and any("fit to the model" in l for l in report["lines"])
+    assert "m_avg" in bpy.data.objects
+    # a file that is not a body: an error, and nothing of it left in the scene
+    before = set(bpy.data.objects)
+    bad = tmp_path / "bad.fbx"
+    bad.write_bytes(b"not an fbx")
+    with pytest.raises(RuntimeError, match="bad.fbx"):
+        bpy.ops.densebody.import_smpl_fbx(filepath=str(bad))
+    assert set(bpy.data.objects) == before
+
+
+def test_seams_and_charts_on_the_body(addon, job_inputs, small_body):
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    assert bpy.ops.densebody.show_seams(what="seams") == {"FINISHED"}
+    colours = body.colour_attribute(obj, "DenseBody seams")
+    counts = np.bincount(small_body.vt_to_v, minlength=len(small_body.v_template))
+    grey, orange, red = (np.all(np.isclose(colours, c, atol=1e-6), axis=1) for c in
+                         ([0.6, 0.6, 0.6], [1.0, 0.45, 0.0], [0.9, 0.0, 0.05]))
+    np.testing.assert_array_equal(grey, counts == 1)
+    np.testing.assert_array_equal(orange, counts == 2)
+    np.testing.assert_array_equal(red, counts >= 3)
+    assert obj.data.color_attributes.active_color.name == "DenseBody seams"
+    assert bpy.ops.densebody.show_seams(what="charts") == {"FINISHED"}
+    corner = body.colour_attribute(obj, "DenseBody charts").reshape(-1, 3, 3)
+    assert np.all(corner[:, 0] == corner[:, 1]) and np.all(corner[:, 0] == corner[:, 2])
+    assert len(np.unique(np.round(corner[:, 0], 5), axis=0)) == len(small_body.chart_names)
+
+
+def test_resample_check_heat_map_is_the_error(addon, job_inputs, small_model):
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    assert bpy.ops.densebody.random_pose(seed=5, scale=0.3) == {"FINISHED"}
+    bpy.context.scene.densebody.map_size = 64
+    assert bpy.ops.densebody.resample_check(method="densebody") == {"FINISHED"}
+    t = uvmap.UVTemplate.load(job_inputs["template"])
+    verts = body.vertices_of(obj)
+    want = np.linalg.norm(t.resample(t.position_map(verts, 64)[None], 64, "densebody")[0]
+                          - verts, axis=1) * 1000
+    attr = obj.data.attributes["densebody_error_mm"]
+    got = np.empty(len(attr.data), np.float32)
+    attr.data.foreach_get("value", got)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+    report = json.loads(obj.densebody.check_report)
+    assert report["mean_mm"] == pytest.approx(want.mean(), rel=1e-5)
+    heat = body.colour_attribute(obj, "DenseBody resample error")
+    worst, best = np.argmax(want), np.argmin(want)
+    assert heat[worst, 0] > 0.9 and heat[best, 2] > 0.8      # red at the top, blue at 0
+
+
+def test_dataset_rows_pose_the_body_and_follow_the_timeline(addon, job_inputs, small_model):
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    data = job_inputs["data"]
+    settings = bpy.context.scene.densebody
+    settings.annot_path = str(job_inputs["annot"])
+    settings.annot_row = 12
+    want = small_model.forward(data["pose"][12], data["shape"][12], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
+    info = json.loads(settings.annot_info)
+    assert info["imagename"] == data["imagename"][12] and info["joint_error_mm"] < 1.0
+    assert len([o for o in bpy.data.objects if o.name.startswith("gt3d ")]) == 14
+    settings.annot_row = 5                           # a NaN row: said, and the body stays
+    assert "NaN" in json.loads(settings.annot_info)["error"]
+    np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
+    settings.follow_timeline = True
+    scene = bpy.context.scene
+    scene.frame_set(scene.frame_start + 30)
+    assert settings.annot_row == 30
+    want = small_model.forward(data["pose"][30], data["shape"][30], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
+
+
+def test_register_twice_and_unregister_leave_nothing(small_body):
+    densebody_addon.register()
+    densebody_addon.unregister()
+    densebody_addon.register()
+    handlers = len(bpy.app.handlers.frame_change_post)
+    densebody_addon.unregister()
+    assert len(bpy.app.handlers.frame_change_post) == handlers - 1
+    from densebody_addon.ui import operators
+    assert operators._import_menu not in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
+    for cls in ("DENSEBODY_OT_import_smpl_fbx", "DENSEBODY_OT_resample_check",
+                "VIEW3D_PT_densebody_dataset"):
+        assert cls not in dir(bpy.types), cls
+    assert not hasattr(bpy.types.Scene, "densebody")
