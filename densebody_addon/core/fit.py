@@ -443,11 +443,13 @@ def _lm(data, params, per_axis, max_iter, tol):
     return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
 
 
-STAGES = (1500, 6000)   # covered pixels of the rounds before the ones on every pixel
+# covered pixels of the rounds before the ones on every pixel: one cheap stage, then every
+# pixel through the normal matrix (measured: a 6,000-pixel middle stage cost 1.5x for nothing)
+STAGES = (1500,)
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, stages=STAGES, max_iter=40, polish=2, init=None, tol=1e-9,
+             num_betas=10, stages=STAGES, max_iter=40, polish=8, init=None, tol=1e-9,
              threads=None):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
