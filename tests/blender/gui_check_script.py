@@ -21,7 +21,9 @@ import bpy  # noqa: E402
 
 from densebody_addon.cli_util import script_argv  # noqa: E402
 
-model_path, template_path, size, out_path = script_argv()
+args = script_argv()
+model_path, template_path, size, out_path = args[:4]
+mode = args[4] if len(args) > 4 else "map"     # "heat": the resample check's heat map
 addon_utils.enable("densebody_addon", default_set=False)
 from densebody_addon.ui import panels  # noqa: E402
 
@@ -46,6 +48,8 @@ for obj in list(bpy.data.objects):
 bpy.ops.densebody.add_body()
 bpy.ops.densebody.random_pose(seed=4, scale=0.35)
 bpy.ops.densebody.show_position_map()
+if mode == "heat":
+    bpy.ops.densebody.resample_check(method="densebody")
 
 
 def setup_view():
@@ -54,7 +58,7 @@ def setup_view():
             space = area.spaces.active
             space.show_region_ui = True
             space.shading.type = "SOLID"
-            space.shading.color_type = "TEXTURE"
+            space.shading.color_type = "VERTEX" if mode == "heat" else "TEXTURE"
             region = next(r for r in area.regions if r.type == "WINDOW")
             with bpy.context.temp_override(area=area, region=region):
                 bpy.ops.view3d.view_axis(type="FRONT")

@@ -176,16 +176,24 @@ def test_panels_draw_in_the_window_of_debian_blender(files, tmp_path):
                    capture_output=True, timeout=300, check=True)
     shot = tmp_path / "gui.png"
     script = os.path.join(ROOT, "tests", "blender", "gui_check_script.py")
-    proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1280x1280x24", BLENDER,
-                           "--factory-startup", str(empty), "-noaudio", "-P", script, "--",
-                           str(files[0]), str(files[1]), str(SIZE), str(shot)],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    for panel in ("body", "pose", "map"):
-        assert f"DRAWN VIEW3D_PT_densebody_{panel}" in proc.stdout, proc.stdout[-3000:]
-    assert "Traceback" not in proc.stdout + proc.stderr
-    picture = images.load_image(shot)
-    assert picture.shape[0] == picture.shape[1] == 1280 and picture.std() > 0.05
+    for mode in ("map", "heat"):
+        shot = tmp_path / f"gui_{mode}.png"
+        proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1280x1280x24", BLENDER,
+                               "--factory-startup", str(empty), "-noaudio", "-P", script, "--",
+                               str(files[0]), str(files[1]), str(SIZE), str(shot), mode],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        for panel in ("body", "pose", "map", "inspect", "dataset"):
+            assert f"DRAWN VIEW3D_PT_densebody_{panel}" in proc.stdout, proc.stdout[-3000:]
+        assert "Traceback" not in proc.stdout + proc.stderr
+        picture = images.load_image(shot)
+        assert picture.shape[0] == picture.shape[1] == 1280 and picture.std() > 0.05
+        if mode == "heat":   # the body in the heat map's colours: strong blues and reds
+            r, g, b = picture[..., 0], picture[..., 1], picture[..., 2]
+            assert np.sum((b > 0.6) & (r < 0.3)) > 500 and np.sum((r > 0.6) & (b < 0.3)) > 50
+        keep = os.environ.get("DENSEBODY_KEEP_SCREENSHOTS")
+        if keep:
+            shutil.copy(shot, os.path.join(keep, shot.name))
 
 
 def test_mesh_from_a_map_file_comes_back_in_metres(addon, files, small_body, small_model,
