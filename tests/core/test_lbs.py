@@ -146,3 +146,29 @@ def test_skin_chunking_does_not_change_results(small_model, rng):
     ref = lbs.skin(wt, skinning, pts, chunk=5)
     for chunk in (1, 2, 3):
         np.testing.assert_allclose(lbs.skin(wt, skinning, pts, chunk=chunk), ref, atol=1e-12)
+
+
+# ---- what mutation testing found untested (tests/MUTATION.md) ---------------------------------
+def test_rodrigues_of_integers_is_float64():
+    from densebody_addon.core import lbs
+    rot = lbs.rodrigues(np.array([[0, 0, 0], [3, 0, 0]]))
+    assert rot.dtype == np.float64
+    np.testing.assert_allclose(rot[1], lbs.rodrigues(np.array([3.0, 0, 0])), atol=0)
+
+
+def test_pose_as_rotation_matrices_without_a_batch_axis(small_model, rng):
+    from densebody_addon.core import lbs
+    pose = rng.normal(size=(24, 3)) * 0.3
+    mats = lbs.rodrigues(pose)                                    # (24, 3, 3): one body
+    got = lbs.as_rotation_matrices(mats.astype(np.float32), 24, np.float64)
+    assert got.shape == (1, 24, 3, 3) and got.dtype == np.float64
+    np.testing.assert_allclose(got[0], mats, atol=1e-7)
+    a = small_model.forward(mats, dtype=np.float64).vertices
+    b = small_model.forward(pose, dtype=np.float64).vertices
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_topological_order_refuses_parents_out_of_range():
+    from densebody_addon.core import lbs
+    with pytest.raises(ValueError, match="out of range 0..2"):
+        lbs.topological_order(np.array([-1, 0, 3]))

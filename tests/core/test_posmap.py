@@ -364,3 +364,45 @@ def test_bilinear_and_densebody_read_the_map_the_right_way_round(small_body):
     assert len(v) > 50
     err = np.abs(dense[v] - field[v]).max(axis=1)
     assert err.max() < 3.0 / size   # the field changes by at most 3 per unit of u or v
+
+
+def test_quantized_maps_are_what_an_integer_image_stores(small_body, small_model, rng):
+    t = _template(small_body, [48])
+    verts = small_model.forward(rng.normal(size=(2, 72)) * 0.3).vertices
+    enc = t.position_map(verts, 48, encoding="bbox")
+    for bits in (8, 16):
+        q = enc.quantized(bits)
+        levels = 2 ** bits - 1
+        np.testing.assert_allclose(q.maps * levels, np.rint(q.maps * levels), atol=1e-3)
+        assert np.abs(q.maps - enc.maps).max() <= 0.5 / levels + 1e-6
+        assert q.bits == bits and q.encoding == enc.encoding
+        np.testing.assert_array_equal(q.offset, enc.offset)
+        np.testing.assert_allclose(q.decode(), enc.decode(), atol=float(enc.scale.max()) / levels)
+
+
+def test_template_file_keeps_its_lookups(small_body, small_model, tmp_path, rng):
+    t = _template(small_body, [32, 48])
+    t.save(tmp_path / "t.npz")
+    back = uvmap.UVTemplate.load(tmp_path / "t.npz")
+    assert sorted(back.lookups) == [32, 48]
+    for size in (32, 48):
+        a, b = t.lookup(size), back.lookup(size)
+        for key in ("pixel", "face", "bary", "margin_pixel", "margin_nbr", "margin_coef",
+                    "margin_offsets"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+        assert (a.size, a.margin, a.margin_mode) == (b.size, b.margin, b.margin_mode)
+    verts = small_model.forward(rng.normal(size=(1, 72)) * 0.3).vertices
+    np.testing.assert_array_equal(t.position_map(verts, 48), back.position_map(verts, 48))
+
+
+@pytest.mark.parametrize("mode", ["extend", "densebody"])
+def test_a_margin_added_later_follows_the_written_rules(small_body, small_model, mode):
+    plain = posmap.rasterized_lookup(small_body.texcoords, small_body.faces_vt, 40, 0)
+    derived = plain.with_margin(3, mode)
+    assert (derived.size, derived.margin, derived.margin_mode) == (40, 3, mode)
+    np.testing.assert_array_equal(derived.pixel, plain.pixel)
+    t = _template(small_body)
+    t.add_lookup(derived)
+    verts = small_model.forward(np.full((1, 72), 0.15)).vertices[0].astype(np.float64)
+    np.testing.assert_allclose(t.position_map(verts, 40),
+                               _reference_map(derived, t.faces, verts), atol=1e-6)
