@@ -507,13 +507,44 @@ def fit_section(body):
                          f"{dense:.1f} | {angle:.3f} | {np.abs(res.betas - betas).max():.3f} | "
                          f"{per_map:.2f} |")
             floors[(size, name)] = (err.mean(), per_map)
+    # convergence from the built-in guess on wide poses, any heading
+    t = uvmap.UVTemplate(body.texcoords, body.faces_vt, body.faces, body.vt_to_v,
+                         len(body.v_template), rest_vertices=body.v_template)
+    t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, 256, 4, "extend"))
+    wide_n, sigma = 200, 0.002
+    rng = np.random.default_rng(77)
+    wide = rng.normal(size=(wide_n, 72)) * 0.5
+    quat = rng.normal(size=(wide_n, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    vec = np.linalg.norm(quat[:, 1:], axis=1, keepdims=True)
+    wide[:, :3] = quat[:, 1:] / np.maximum(vec, 1e-12) * 2 * np.arctan2(vec, quat[:, :1])
+    wide_betas = rng.normal(size=(wide_n, 10))
+    truth = model.forward(wide, wide_betas, dtype=np.float64).vertices
+    reached, errors = 0, []
+    start = time.perf_counter()
+    for a in range(0, wide_n, 20):
+        maps = np.ascontiguousarray(t.position_map(truth[a:a + 20], 256))
+        maps = maps + sigma * rng.normal(size=maps.shape)
+        res = fit.fit_maps(model, t, maps, 256)
+        reached += int(np.sum(res.residual < 1.05 * sigma))
+        errors += list(np.linalg.norm(res.vertices - truth[a:a + 20], axis=2).mean(axis=1) * 1000)
+    wide_time = (time.perf_counter() - start) / wide_n
+    errors = np.array(errors)
+    lines += ["", f"Convergence: {wide_n} poses drawn wider than Human3.6M's (joint axis-angles "
+              f"N(0, 0.5), headings uniform over all rotations, betas N(0, 1)), 2 mm noise at "
+              f"256: the residual reached the noise level (rms < 1.05 x 2 mm) on {reached} "
+              f"({reached / wide_n:.1%}); mean vertex error median {np.median(errors):.2f} mm, "
+              f"99th percentile {np.percentile(errors, 99):.2f} mm, worst {errors.max():.1f} mm; "
+              f"{wide_time:.2f} s a map (batches of 20 on {os.cpu_count()} threads)."]
     e5, t5 = floors[(256, "noise 5 mm")]
     e8, _ = floors[(256, "png8")]
     lines += ["", f"Goals at 256: 5 mm noise <= 1 mm mean ({e5:.2f}: "
               f"{'met' if e5 <= 1 else 'NOT met'}); png8 <= 0.5 mm ({e8:.2f}: "
               f"{'met' if e8 <= 0.5 else 'NOT met'}); >= 10 maps/s ({1 / t5:.1f} maps/s, one "
-              f"process: {'met' if 1 / t5 >= 10 else 'NOT met'}); one map under a second "
-              f"({t5:.2f} s: {'met' if t5 < 1 else 'NOT met'})."]
+              f"batch of 4 on {os.cpu_count()} threads: {'met' if 1 / t5 >= 10 else 'NOT met'}); "
+              "one map under a second "
+              f"({t5:.2f} s: {'met' if t5 < 1 else 'NOT met'}); converges on >= 99% of wide "
+              f"poses ({reached / wide_n:.1%}: {'met' if reached >= 0.99 * wide_n else 'NOT met'})."]
     return lines
 
 

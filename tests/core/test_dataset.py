@@ -152,10 +152,12 @@ def test_bad_options_and_files_exit_2(job_inputs, small_body, tmp_path):
         (["--template", tmp_path / "other.npz"], "not the same body"),
         (["--annot", tmp_path / "none.h5"], "no such file"),
         (["--annot", job_inputs["model"]], "not an HDF5 file"),
-        (["--size", "128"], "no lookup table for size 128"),
         (["--encoding", "float", "--format", "png8"], None),
         (["--shard", "3/3"], "--shard"),
     ]
+    import importlib.util
+    if importlib.util.find_spec("bpy") is None:   # with Blender, the missing size is baked
+        cases.append((["--size", "128"], "no lookup table for size 128"))
     for change, message in cases:
         args = job_args(job_inputs, out)
         for k in range(0, len(change), 2):
@@ -201,12 +203,21 @@ def test_job_output_and_loader(job_inputs, clean_run, small_model):
         np.testing.assert_allclose(data["gt2d"][j], gt2d)
 
 
-def _run_and_kill(args, delay):
+def _run_and_kill(args, out, parts_before_kill, extra_delay):
+    """Start the job in its own process group; once ``parts_before_kill`` chunks are done (or
+    the job ends), wait ``extra_delay`` s and kill the whole group with SIGKILL."""
     env = dict(os.environ, PYTHONPATH=ROOT)
     proc = subprocess.Popen([sys.executable, SCRIPT, *map(str, args)], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-    time.sleep(delay)
+    deadline = time.time() + 120
+    while proc.poll() is None and time.time() < deadline:
+        parts = out / "parts"
+        if parts.exists() and sum(n.startswith("chunk-") for n in os.listdir(parts)) \
+                >= parts_before_kill:
+            break
+        time.sleep(0.01)
+    time.sleep(extra_delay)
     try:
         os.killpg(proc.pid, signal.SIGKILL)   # the whole group, workers included
     except ProcessLookupError:
@@ -227,17 +238,16 @@ def test_kill_9_and_resume_is_byte_identical(job_inputs, small_body, tmp_path):
     annot.write_annot(tmp_path / "big.h5", big)
     inputs = dict(job_inputs, annot=tmp_path / "big.h5")
     clean = tmp_path / "clean"
-    start = time.perf_counter()
     assert run_job(*job_args(inputs, clean, "--workers", "2", "--mesh")).returncode == 0
-    duration = time.perf_counter() - start
     out = tmp_path / "out"
     args = job_args(inputs, out, "--workers", "2", "--mesh")
     rnd = random.Random(7)
+    chunks = len(dataset.chunks_of(2400))
     partial = 0
-    for _ in range(3):
-        _run_and_kill(args, rnd.uniform(0.5, 0.9 * duration))
-        done = len(os.listdir(out / "parts")) if (out / "parts").exists() else 0
-        partial += not (out / "annot_convert.npy").exists() and done > 0
+    for k in range(3):   # at random points of the work, each kill further on than the last
+        _run_and_kill(args, out, rnd.randint(1 + 10 * k, 10 + 10 * k), rnd.uniform(0, 0.05))
+        done = sum(n.startswith("chunk-") for n in os.listdir(out / "parts"))
+        partial += not (out / "annot_convert.npy").exists() and 0 < done < chunks
     assert partial >= 2, "the kills came too late to interrupt anything"
     res = run_job(*args)
     assert res.returncode == 0, res.stderr
