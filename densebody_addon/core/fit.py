@@ -317,6 +317,9 @@ class _PixelData:
         w = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
         return float(np.sum(np.where(a <= k, r * r, 2 * k * a - k * k))), (r, w)
 
+    def gradient(self, jac, state):
+        return self.normal(jac, state)[1]
+
     def normal(self, jac, state, chunk=4000):
         """J^T W J (P, P) and J^T W r (P,) of the pixels, from vertex derivatives (V', 3, P)
         and the state of :meth:`evaluate`, in chunks of pixels."""
@@ -368,6 +371,10 @@ class _NormalData:
         r = self.rows @ placed - self.target
         return float(np.sum(r * r)), r
 
+    def gradient(self, jac, res):
+        back = self.rows_t @ res                                          # (V, 3)
+        return np.einsum("vcp,vc->p", jac, back)
+
     def normal(self, jac, res):
         npar = jac.shape[2]
         h, g = np.zeros((npar, npar)), np.zeros(npar)
@@ -401,19 +408,25 @@ def _placed_jacobian(body, params, per_axis, with_jacobian=True):
     return placed, full
 
 
-def _lm(data, params, per_axis, max_iter, tol):
+def _lm(data, params, per_axis, max_iter, tol, reuse=1):
     """Levenberg-Marquardt on one map's pixels ``data`` (bound to the map); returns (params,
     rms, iterations, converged). Damping: Marquardt's scaled diagonal, down 10x after a step
     that lowers the loss, up 10x until one does; stops when the loss falls by less than
-    ``tol`` (relative)."""
+    ``tol`` (relative). ``reuse``: rounds that keep one Jacobian and Gauss-Newton matrix (only
+    the gradient is remade, from the new residuals); it is remade at every ``reuse``-th round,
+    after a failed step and before stopping, so the end point is a true stationary point."""
     body = data.body
     lam = 1e-4
     placed, jac = _placed_jacobian(body, params, per_axis)
     loss, state = data.evaluate(placed)
     converged = False
     it, gain = 0, np.inf
+    fresh, h = True, None
     for it in range(1, max_iter + 1):
-        h, g = data.normal(jac, state)
+        if fresh or h is None:
+            h, g = data.normal(jac, state)
+        else:
+            g = data.gradient(jac, state)
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
         improved = False
         for _ in range(12):
@@ -430,15 +443,22 @@ def _lm(data, params, per_axis, max_iter, tol):
                 break
             lam *= 10
         if not improved:
+            if not fresh:         # the kept Jacobian went stale: remake it and try again
+                placed, jac = _placed_jacobian(body, params, per_axis)
+                fresh = True
+                continue
             converged = True      # no step lowers the loss: a minimum (to rounding)
             break
         gain = (loss - loss_t) / max(loss, 1e-300)
         params, loss, state = trial, loss_t, state_t
         lam = max(lam / 10, 1e-12)
-        if gain < tol or loss <= 1e-24 * data.energy:   # no more to gain, or an exact fit
+        done = gain < tol or loss <= 1e-24 * data.energy   # no more to gain, or an exact fit
+        if done and fresh:
             converged = True
             break
-        placed, jac = _placed_jacobian(body, params, per_axis)
+        fresh = done or it % reuse == 0
+        if fresh:
+            placed, jac = _placed_jacobian(body, params, per_axis)
     # out of rounds but nearly stationary (the last step gained < 0.01%): converged too
     return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
 
@@ -449,7 +469,7 @@ STAGES = (1500,)
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, stages=STAGES, max_iter=40, polish=8, init=None, tol=1e-9,
+             num_betas=10, stages=STAGES, max_iter=40, polish=10, init=None, tol=1e-9,
              threads=None):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
@@ -504,7 +524,7 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
         total = 0
         for data, iters in rounds:
             params, rms, it, ok = _lm(data.bind(flat, robust), params, per_axis_scale,
-                                      iters, tol)
+                                      iters, tol, reuse=1 if data is rounds[0][0] else 4)
             total += it
         return params, rms, total, ok
 
