@@ -94,8 +94,10 @@ class _Body:
         return _Body(self.model, self.nb, vertices)
 
 
-def body_jacobian(body: "_Body", pose, betas, with_jacobian=True):
-    """Vertices (V, 3) of one body and dV/d(pose, betas) (V, 3, 3J + B) (or None)."""
+def body_jacobian(body: "_Body", pose, betas, with_jacobian=True, blend_terms=True):
+    """Vertices (V, 3) of one body and dV/d(pose, betas) (V, 3, 3J + B) (or None).
+    ``blend_terms=False`` leaves the pose correctives' share out of the derivatives (a third
+    of their cost, a small part of their value: good enough to steer the first rounds)."""
     nj, nb = body.nj, body.nb
     r = np.asarray(pose, np.float64).reshape(nj, 3)
     b = np.zeros(nb)
@@ -145,10 +147,11 @@ def body_jacobian(body: "_Body", pose, betas, with_jacobian=True):
     jac[:, :, :3 * nj] = rigid.transpose(0, 3, 1, 2).reshape(nv, 3, 3 * nj)
     # pose, blend-shape part: d points / d r_kc through the 9 features of joint k (k >= 1)
     blend_rot = blend[:, :, :3]
-    dfeat = d_rot[1:].reshape(nj - 1, 9, 3)                               # (J-1, 9, 3c)
-    dpoints = body.posedirs_by_joint @ dfeat                              # (J-1, 3V, 3c)
-    dpoints = dpoints.reshape(nj - 1, nv, 3, 3).transpose(1, 2, 0, 3).reshape(nv, 3, -1)
-    jac[:, :, 3:3 * nj] += _apply3(blend_rot, dpoints)
+    if blend_terms:
+        dfeat = d_rot[1:].reshape(nj - 1, 9, 3)                           # (J-1, 9, 3c)
+        dpoints = body.posedirs_by_joint @ dfeat                          # (J-1, 3V, 3c)
+        dpoints = dpoints.reshape(nj - 1, nv, 3, 3).transpose(1, 2, 0, 3).reshape(nv, 3, -1)
+        jac[:, :, 3:3 * nj] += _apply3(blend_rot, dpoints)
     # betas: the rest points and the joints move
     d_joints = body.joint_dirs                                            # (J, 3, B)
     d_world = np.empty_like(d_joints)
@@ -386,14 +389,14 @@ class _NormalData:
         return h, g
 
 
-def _placed_jacobian(body, params, per_axis, with_jacobian=True):
+def _placed_jacobian(body, params, per_axis, with_jacobian=True, blend_terms=True):
     nj, nb = body.nj, body.nb
     pose, betas = params[:3 * nj], params[3 * nj:3 * nj + nb]
     k = 3 * nj + nb
     ns = 3 if per_axis else 1
     scale = params[k:k + ns]
     trans = params[k + ns:k + ns + 3]
-    verts, jac = body_jacobian(body, pose, betas, with_jacobian)
+    verts, jac = body_jacobian(body, pose, betas, with_jacobian, blend_terms)
     placed = verts * scale + trans
     if not with_jacobian:
         return placed, None
@@ -408,16 +411,17 @@ def _placed_jacobian(body, params, per_axis, with_jacobian=True):
     return placed, full
 
 
-def _lm(data, params, per_axis, max_iter, tol, reuse=1):
+def _lm(data, params, per_axis, max_iter, tol, reuse=1, exact=True):
     """Levenberg-Marquardt on one map's pixels ``data`` (bound to the map); returns (params,
     rms, iterations, converged). Damping: Marquardt's scaled diagonal, down 10x after a step
     that lowers the loss, up 10x until one does; stops when the loss falls by less than
     ``tol`` (relative). ``reuse``: rounds that keep one Jacobian and Gauss-Newton matrix (only
     the gradient is remade, from the new residuals); it is remade at every ``reuse``-th round,
-    after a failed step and before stopping, so the end point is a true stationary point."""
+    after a failed step and before stopping, so the end point is a true stationary point.
+    ``exact=False``: Jacobians without the pose correctives' share (first rounds only)."""
     body = data.body
     lam = 1e-4
-    placed, jac = _placed_jacobian(body, params, per_axis)
+    placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
     loss, state = data.evaluate(placed)
     converged = False
     it, gain = 0, np.inf
@@ -444,7 +448,7 @@ def _lm(data, params, per_axis, max_iter, tol, reuse=1):
             lam *= 10
         if not improved:
             if not fresh:         # the kept Jacobian went stale: remake it and try again
-                placed, jac = _placed_jacobian(body, params, per_axis)
+                placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
                 fresh = True
                 continue
             converged = True      # no step lowers the loss: a minimum (to rounding)
@@ -458,7 +462,7 @@ def _lm(data, params, per_axis, max_iter, tol, reuse=1):
             break
         fresh = done or it % reuse == 0
         if fresh:
-            placed, jac = _placed_jacobian(body, params, per_axis)
+            placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
     # out of rounds but nearly stationary (the last step gained < 0.01%): converged too
     return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
 
@@ -524,7 +528,8 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
         total = 0
         for data, iters in rounds:
             params, rms, it, ok = _lm(data.bind(flat, robust), params, per_axis_scale,
-                                      iters, tol, reuse=1 if data is rounds[0][0] else 4)
+                                      iters, tol, reuse=1 if data is rounds[0][0] else 4,
+                                      exact=data is rounds[-1][0])
             total += it
         return params, rms, total, ok
 
