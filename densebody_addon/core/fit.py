@@ -415,13 +415,16 @@ def _lm(data, params, per_axis, max_iter, tol, reuse=1, exact=True):
     """Levenberg-Marquardt on one map's pixels ``data`` (bound to the map); returns (params,
     rms, iterations, converged). Damping: Marquardt's scaled diagonal, down 10x after a step
     that lowers the loss, up 10x until one does; stops when the loss falls by less than
-    ``tol`` (relative). ``reuse``: rounds that keep one Jacobian and Gauss-Newton matrix (only
-    the gradient is remade, from the new residuals); it is remade at every ``reuse``-th round,
-    after a failed step and before stopping, so the end point is a true stationary point.
-    ``exact=False``: Jacobians without the pose correctives' share (first rounds only)."""
+    ``tol`` (relative).
+
+    Cheap rounds first: the Jacobian leaves out the pose correctives' share and is kept for
+    ``reuse`` rounds (only the gradient is remade from the new residuals). A failed step remakes
+    it; so does convergence, and with ``exact`` the rounds go on with the exact Jacobian until
+    they converge with a fresh one: the end point is a true stationary point."""
     body = data.body
     lam = 1e-4
-    placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
+    full = exact and reuse == 1           # steered exactly from the start
+    placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
     loss, state = data.evaluate(placed)
     converged = False
     it, gain = 0, np.inf
@@ -447,8 +450,9 @@ def _lm(data, params, per_axis, max_iter, tol, reuse=1, exact=True):
                 break
             lam *= 10
         if not improved:
-            if not fresh:         # the kept Jacobian went stale: remake it and try again
-                placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
+            if not fresh or (exact and not full):   # stale or inexact: remake, try again
+                full = full or exact
+                placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
                 fresh = True
                 continue
             converged = True      # no step lowers the loss: a minimum (to rounding)
@@ -457,12 +461,14 @@ def _lm(data, params, per_axis, max_iter, tol, reuse=1, exact=True):
         params, loss, state = trial, loss_t, state_t
         lam = max(lam / 10, 1e-12)
         done = gain < tol or loss <= 1e-24 * data.energy   # no more to gain, or an exact fit
-        if done and fresh:
+        if done and fresh and (full or not exact):
             converged = True
             break
+        if done and exact:
+            full = True
         fresh = done or it % reuse == 0
         if fresh:
-            placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=exact)
+            placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
     # out of rounds but nearly stationary (the last step gained < 0.01%): converged too
     return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
 
