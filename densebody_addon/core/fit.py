@@ -353,15 +353,16 @@ class _NormalData:
     def __init__(self, template, size, body):
         import scipy.sparse as sp
         table = template.lookup(size)
-        nv = template.num_vertices
+        # only the vertices some covered pixel touches (the others do not enter the loss)
+        self.vertices, local = np.unique(template.faces[table.face], return_inverse=True)
+        nv = len(self.vertices)
         self.rows = sp.csr_matrix((table.bary.astype(np.float64).ravel(),
-                                   (np.repeat(np.arange(len(table.pixel)), 3),
-                                    template.faces[table.face].ravel())),
+                                   (np.repeat(np.arange(len(table.pixel)), 3), local.ravel())),
                                   shape=(len(table.pixel), nv))
         self.rows_t = self.rows.T.tocsr()
         self.normal_matrix = (self.rows_t @ self.rows).tocsr()
         self.pixel = table.pixel
-        self.body = body
+        self.body = body.subset(self.vertices)
 
     def bind(self, flat_map, robust):
         bound = copy.copy(self)
