@@ -535,13 +535,13 @@ def fit_section(body):
               f"256: the residual reached the noise level (rms < 1.05 x 2 mm) on {reached} "
               f"({reached / wide_n:.1%}); mean vertex error median {np.median(errors):.2f} mm, "
               f"99th percentile {np.percentile(errors, 99):.2f} mm, worst {errors.max():.1f} mm; "
-              f"{wide_time:.2f} s a map (batches of 20 on {os.cpu_count()} threads)."]
+              f"{wide_time:.2f} s a map (batches of 20, one thread)."]
     e5, t5 = floors[(256, "noise 5 mm")]
     e8, _ = floors[(256, "png8")]
     lines += ["", f"Goals at 256: 5 mm noise <= 1 mm mean ({e5:.2f}: "
               f"{'met' if e5 <= 1 else 'NOT met'}); png8 <= 0.5 mm ({e8:.2f}: "
               f"{'met' if e8 <= 0.5 else 'NOT met'}); >= 10 maps/s ({1 / t5:.1f} maps/s, one "
-              f"batch of 4 on {os.cpu_count()} threads: {'met' if 1 / t5 >= 10 else 'NOT met'}); "
+              f"batch of 4, one thread: {'met' if 1 / t5 >= 10 else 'NOT met'}); "
               "one map under a second "
               f"({t5:.2f} s: {'met' if t5 < 1 else 'NOT met'}); converges on >= 99% of wide "
               f"poses ({reached / wide_n:.1%}: {'met' if reached >= 0.99 * wide_n else 'NOT met'})."]

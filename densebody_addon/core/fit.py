@@ -17,7 +17,6 @@ Shapes: V vertices, J joints (24), B betas used (10), P = 3J + B + scale (1 or 3
 from __future__ import annotations
 
 import copy
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -491,7 +490,8 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     ``stages``: covered pixels (spread over the layout) of the first rounds, after which up to
     ``polish`` rounds use them all. ``init``: (pose (N, 72), betas (N, B), scale, translation)
     to start from instead of the built-in guess (lsq resample, Procrustes, joint chain).
-    ``threads``: maps fitted at once (default: the cores).
+    ``threads``: maps fitted at once on threads (default 1: measured here, two threads ran
+    1.5x slower than one, NumPy's small operations holding the GIL and BLAS on both cores).
     Returns a :class:`FitResult`; ``vertices`` are X = scale * V(pose, betas) + translation.
     """
     from .posmap import EncodedMaps
@@ -540,9 +540,8 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
             total += it
         return params, rms, total, ok
 
-    workers = min(n, os.cpu_count() or 1) if threads is None else max(1, int(threads))
+    workers = 1 if threads is None else max(1, min(n, int(threads)))
     if workers > 1:
-        # NumPy's products and scipy's sparse ones release the GIL: maps on threads
         from concurrent.futures import ThreadPoolExecutor
         with ThreadPoolExecutor(workers) as pool:
             results = list(pool.map(one, range(n)))
