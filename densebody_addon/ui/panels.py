@@ -61,29 +61,30 @@ class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):
         row.operator("densebody.reset_body", icon="LOOP_BACK")
 
 
-class VIEW3D_PT_densebody_map(BodyPanel, bpy.types.Panel):
-    bl_label = "UV Position Map"
+class TemplateBodyPanel(BodyPanel):
+    """A body panel that needs the body's UV template: ``draw_with_template`` draws it."""
 
     def draw(self, context):
-        layout = self.layout
         obj = active_body(context)
         if not obj.densebody.template_path:
-            layout.label(text="This body was added without a UV template", icon="INFO")
+            self.layout.label(text="This body was added without a UV template", icon="INFO")
             return
+        self.draw_with_template(context, self.layout, obj)
+
+
+class VIEW3D_PT_densebody_map(TemplateBodyPanel, bpy.types.Panel):
+    bl_label = "UV Position Map"
+
+    def draw_with_template(self, context, layout, obj):
         layout.prop(context.scene.densebody, "map_size")
         layout.operator("densebody.show_position_map", icon="TEXTURE")
         layout.label(text="Solid view: Color > Texture")
 
 
-class VIEW3D_PT_densebody_inspect(BodyPanel, bpy.types.Panel):
+class VIEW3D_PT_densebody_inspect(TemplateBodyPanel, bpy.types.Panel):
     bl_label = "Inspect UV Layout"
 
-    def draw(self, context):
-        layout = self.layout
-        obj = active_body(context)
-        if not obj.densebody.template_path:
-            layout.label(text="This body was added without a UV template", icon="INFO")
-            return
+    def draw_with_template(self, context, layout, obj):
         row = layout.row(align=True)
         row.operator("densebody.show_seams", text="Seams").what = "seams"
         row.operator("densebody.show_seams", text="Charts").what = "charts"
