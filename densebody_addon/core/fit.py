@@ -479,7 +479,7 @@ STAGES = (1500,)
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, stages=STAGES, max_iter=40, polish=10, init=None, tol=1e-9,
+             num_betas=10, stages=STAGES, max_iter=40, polish=14, init=None, tol=1e-9,
              threads=None):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
