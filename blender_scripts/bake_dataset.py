@@ -304,8 +304,20 @@ def _openblas_core():
 
 # ---- work -------------------------------------------------------------------------------------
 def _pending(out, chunks):
+    """Chunks whose part file is not there or not readable (loads each: for start-up)."""
     from densebody_addon.core import dataset
     return [c for c in chunks if dataset.read_part(out, c[0]) is None]
+
+
+def _rows_done(out, chunks):
+    """Rows of the chunks whose part file is there (a directory listing: for progress)."""
+    from densebody_addon.core import dataset
+    try:
+        names = set(os.listdir(os.path.join(out, "parts")))
+    except FileNotFoundError:
+        return 0
+    return sum(b - a for c, a, b in chunks
+               if os.path.basename(dataset.part_path(out, c)) in names)
 
 
 def _writer(options, out):
@@ -484,7 +496,7 @@ def _run_workers(out, shard, count, chunks, total, left, log):
                       "same command again to go on", file=sys.stderr)
                 sys.exit(1)
             if all(c == 0 for c in codes) or now - last > 2.0:
-                still = sum(b - a for _, a, b in _pending(out, chunks))
+                still = total - _rows_done(out, chunks)
                 done = left - still
                 rate = done / max(now - start, 1e-9)
                 eta = still / rate if rate > 0 else float("inf")
