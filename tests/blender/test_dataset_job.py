@@ -175,3 +175,17 @@ def test_images_are_cropped_and_line_up_with_gt2d_and_the_body(job_inputs, small
         placed = (lsp - ds["align_centre"][k]) @ ds["align_rotation"][k] * ds["align_scale"][k] \
             + ds["align_translation"][k]
         assert np.abs(placed[:, :2] - ds["gt2d"][k]).mean() < 1.0
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None, reason="Debian's blender is not installed")
+def test_bad_input_under_debian_blender_exits_2(job_inputs, tmp_path):
+    out = tmp_path / "out"
+    res = subprocess.run([BLENDER, "-b", "--factory-startup", "-noaudio", "-P", SCRIPT, "--",
+                          "--annot", tmp_path / "none.h5", "--smpl", job_inputs["model"],
+                          "--template", job_inputs["template"], "--out", out],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert res.returncode == 2
+    assert [l for l in res.stderr.splitlines() if l.startswith("error:")] == [
+        f"error: {tmp_path / 'none.h5'}: no such file"]
+    assert not out.exists()
