@@ -318,13 +318,66 @@ class DENSEBODY_OT_resample_check(TemplateBodyOperator, bpy.types.Operator):
                               f"{report['max_mm']:.2f} mm, {report['under_1mm']:.0%} under 1 mm")
 
 
+def read_pose_file(path) -> np.ndarray:
+    """A pose (24, 3) axis-angle from .npy / .npz / .pkl: 72 values or 24 x 3, in the file
+    itself, under the key 'pose' (or 'poses' / 'body_pose' with 'global_orient'), first row of a
+    batch. Pickles go through the restricted loader."""
+    from ..core import pickles
+    path = bpy.path.abspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such file")
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".npy":
+        data = np.load(path, allow_pickle=False)
+    elif ext == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    elif ext == ".pkl":
+        data = pickles.load(path)
+    else:
+        raise ValueError(f"{path}: expected a .npy, .npz or .pkl pose file")
+    if isinstance(data, dict):
+        if "pose" in data or "poses" in data:
+            data = data.get("pose", data.get("poses"))
+        elif "body_pose" in data and "global_orient" in data:
+            data = np.concatenate([np.reshape(data["global_orient"], (-1, 3))[:1].ravel(),
+                                   np.reshape(data["body_pose"], -1)[:69]])
+        else:
+            raise ValueError(f"{path}: no 'pose' key (has {sorted(data)})")
+    arr = np.asarray(data, np.float64)
+    if arr.size % 72 or arr.size == 0:
+        raise ValueError(f"{path}: expected 72 values (24 joints x 3) per pose, found shape "
+                         f"{arr.shape}")
+    pose = arr.reshape(-1, 72)[0].reshape(24, 3)
+    if not np.all(np.isfinite(pose)):
+        raise ValueError(f"{path}: the pose holds NaN or inf values")
+    return pose
+
+
+class DENSEBODY_OT_load_pose(BodyOperator, bpy.types.Operator):
+    """Pose the active body from a file: .npy / .npz / .pkl holding 72 axis-angle values
+    (24 joints x 3), or a dict with 'pose' (the first pose of a batch)"""
+    bl_idname = "densebody.load_pose"
+    bl_label = "Load Pose"
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.npy;*.npz;*.pkl", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def run(self, context, obj):
+        obj.densebody.pose = read_pose_file(self.filepath).tolist()
+
+
 def _import_menu(self, context):
     self.layout.operator(DENSEBODY_OT_import_smpl_fbx.bl_idname, text="SMPL FBX (.fbx)")
 
 
 CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
            DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map, DENSEBODY_OT_import_smpl_fbx,
-           DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check)
+           DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check, DENSEBODY_OT_load_pose)
 
 _register, _unregister = bpy.utils.register_classes_factory(CLASSES)
 

@@ -59,6 +59,7 @@ class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("densebody.random_pose", icon="MOD_NOISE")
         row.operator("densebody.reset_body", icon="LOOP_BACK")
+        layout.operator("densebody.load_pose", icon="FILEBROWSER")
 
 
 class TemplateBodyPanel(BodyPanel):

@@ -123,3 +123,31 @@ def test_register_twice_and_unregister_leave_nothing(small_body):
                 "VIEW3D_PT_densebody_dataset"):
         assert cls not in dir(bpy.types), cls
     assert not hasattr(bpy.types.Scene, "densebody")
+
+
+def test_pose_from_files(addon, job_inputs, small_model, tmp_path):
+    import os
+    import pickle
+    from densebody_addon.core import pickles
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    pose = np.random.default_rng(3).normal(size=72) * 0.3
+    want = small_model.forward(pose, dtype=np.float64).vertices[0]
+    np.save(tmp_path / "p.npy", pose.reshape(24, 3))
+    np.savez(tmp_path / "p.npz", poses=pose[None].repeat(3, 0))
+    pickles.dump_py2({"pose": pose, "betas": np.zeros(10)}, tmp_path / "p.pkl")
+    for name in ("p.npy", "p.npz", "p.pkl"):
+        bpy.ops.densebody.reset_body()
+        assert bpy.ops.densebody.load_pose(filepath=str(tmp_path / name)) == {"FINISHED"}
+        np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5, err_msg=name)
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+    (tmp_path / "evil.pkl").write_bytes(pickle.dumps({"pose": Evil()}, protocol=2))
+    with pytest.raises(RuntimeError, match="refusing to load global"):
+        bpy.ops.densebody.load_pose(filepath=str(tmp_path / "evil.pkl"))
+    assert not marker.exists()
+    np.save(tmp_path / "bad.npy", np.zeros(70))
+    with pytest.raises(RuntimeError, match="expected 72 values"):
+        bpy.ops.densebody.load_pose(filepath=str(tmp_path / "bad.npy"))
