@@ -1,6 +1,8 @@
 """Building SMPL-structured Blender objects from arrays (the synthetic body, posed meshes)."""
 from __future__ import annotations
 
+import contextlib
+
 import bpy
 import numpy as np
 
@@ -103,11 +105,45 @@ def make_smpl_rig(body, mesh_name="m_avg"):
 
 
 def export_fbx(path, global_scale=1.0):
-    """Blender's own FBX exporter, keeping shape keys and the rest pose (no modifiers)."""
-    bpy.ops.export_scene.fbx(filepath=str(path), use_selection=False,
-                             object_types={"ARMATURE", "MESH"}, use_mesh_modifiers=False,
-                             add_leaf_bones=False, bake_anim=False, mesh_smooth_type="OFF",
-                             global_scale=global_scale, axis_forward="-Z", axis_up="Y")
+    """Blender's own FBX exporter, keeping shape keys and the rest pose (no modifiers); the
+    same scene gives the same bytes (see :func:`_reproducible_fbx`)."""
+    with _reproducible_fbx():
+        bpy.ops.export_scene.fbx(filepath=str(path), use_selection=False,
+                                 object_types={"ARMATURE", "MESH"}, use_mesh_modifiers=False,
+                                 add_leaf_bones=False, bake_anim=False, mesh_smooth_type="OFF",
+                                 global_scale=global_scale, axis_forward="-Z", axis_up="Y")
+
+
+@contextlib.contextmanager
+def _reproducible_fbx():
+    """Blender's FBX exporter stamps the file with the time and derives its object ids from
+    Python's ``hash`` of their names, which is salted per process: two exports of one scene
+    differ. For the synthetic files (inputs whose hashes identify a job) the stamp is fixed and
+    the ids come from a digest of the names, with the exporter's id tables fresh."""
+    import datetime
+    import functools
+    import hashlib
+    from io_scene_fbx import export_fbx_bin, fbx_utils
+
+    def stable_hash(key):
+        return int.from_bytes(hashlib.sha1(repr(key).encode()).digest()[:8], "little") >> 1
+
+    header = export_fbx_bin.fbx_header_elements
+    tables = fbx_utils._keys_to_uuids.copy(), fbx_utils._uuids_to_keys.copy()
+    fbx_utils._keys_to_uuids.clear()
+    fbx_utils._uuids_to_keys.clear()
+    export_fbx_bin.fbx_header_elements = functools.partial(
+        header, time=datetime.datetime(2000, 1, 1))
+    fbx_utils.hash = stable_hash          # found before the builtin by the module's code
+    try:
+        yield
+    finally:
+        del fbx_utils.hash
+        export_fbx_bin.fbx_header_elements = header
+        fbx_utils._keys_to_uuids.clear()
+        fbx_utils._uuids_to_keys.clear()
+        fbx_utils._keys_to_uuids.update(tables[0])
+        fbx_utils._uuids_to_keys.update(tables[1])
 
 
 def write_synthetic_fbx(body, path, mesh_name="m_avg", global_scale=100.0):

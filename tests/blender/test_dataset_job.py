@@ -189,3 +189,20 @@ def test_bad_input_under_debian_blender_exits_2(job_inputs, tmp_path):
     assert [l for l in res.stderr.splitlines() if l.startswith("error:")] == [
         f"error: {tmp_path / 'none.h5'}: no such file"]
     assert not out.exists()
+
+
+def test_the_demo_writes_the_same_bytes_twice(tmp_path):
+    """Two runs of `--demo OUT` from scratch (each making its synthetic FBX, whose object ids
+    Blender derives from a per-process salted hash) leave the same files in OUT."""
+    import hashlib
+    out = tmp_path / "demo"
+    digests = []
+    for _ in range(2):
+        import shutil
+        shutil.rmtree(out, ignore_errors=True)
+        res = run_job("--demo", out, "--limit", 12, "--workers", 1, "--quiet", timeout=900)
+        assert res.returncode == 0, res.stderr[-3000:]
+        digests.append({str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+                        for p in sorted(out.rglob("*")) if p.is_file() and p.suffix != ".log"})
+    assert digests[0] == digests[1]
+    assert "inputs/basicModel_m_lbs_10_207_0_v1.0.2.fbx" in digests[0]
