@@ -200,13 +200,18 @@ def _load_inputs(args):
 
 
 def _check_names(annot, options):
-    """Two rows with one image name would write one map file twice."""
+    """Every name decodes, names a frame (with --images) and is unique (two rows with one
+    name would write one map file twice): before any work."""
+    from densebody_addon.core import annot as annot_mod
     from densebody_addon.core import dataset
     from densebody_addon.core.annot import CHUNK
     seen = {}
     n = len(annot) if options.limit is None else min(len(annot), options.limit)
     for a in range(0, n, CHUNK):
-        names = annot._names(a, min(n, a + CHUNK))
+        try:
+            names = annot.names(a, min(n, a + CHUNK))
+        except annot_mod.AnnotError as exc:
+            fail(str(exc))
         for k, name in enumerate(names):
             if options.images and not os.path.isfile(os.path.join(options.images, name)):
                 fail(f"{annot.path}: key 'imagename': row {a + k} names "
@@ -321,7 +326,7 @@ def _rows_done(out, chunks):
 
 
 def _writer(options, out):
-    if options.format == "npy" and not _has_bpy():
+    if options.format == "npy":        # no Blender needed
         from densebody_addon.core.files import save_npy
 
         class NpyWriter:
@@ -376,11 +381,10 @@ def _work(out, options, model, template, annot, chunks, stop_when_orphaned=None)
 
 
 def _load_job(out):
-    """A job folder's options and inputs (for workers and --merge)."""
+    """A job folder's job.json, options and annot.h5 (for workers and --merge)."""
     import json
     from densebody_addon.core import annot as annot_mod
-    from densebody_addon.core import dataset, smpl
-    from densebody_addon.core.uvmap import UVTemplate
+    from densebody_addon.core import dataset
     path = os.path.join(out, "job.json")
     if not os.path.exists(path):
         fail(f"{path}: no such file: {out} is not a job folder")
@@ -392,12 +396,14 @@ def _load_job(out):
         annot = annot_mod.open_annot(job["annot"])
     except annot_mod.AnnotError as exc:
         fail(str(exc))
-    return job, options, annot, smpl, UVTemplate
+    return job, options, annot
 
 
 def _worker_main(args):
     out = args.worker
-    job, options, annot, smpl, UVTemplate = _load_job(out)
+    from densebody_addon.core import smpl
+    from densebody_addon.core.uvmap import UVTemplate
+    job, options, annot = _load_job(out)
     _die_with_parent()
     parent = os.getppid()
     model = smpl.load_model(job["smpl"])
@@ -524,7 +530,7 @@ def _producer(options):
 def _merge_main(args, log):
     from densebody_addon.core import dataset
     out = args.merge
-    job, options, annot, _, _ = _load_job(out)
+    job, options, annot = _load_job(out)
     try:
         report = dataset.merge(out, annot, options, dataset.chunks_of(len(annot), options.limit),
                                _producer(options))

@@ -159,21 +159,20 @@ class MapWriter:
     settings for all of them (``save_image`` makes and removes an image per file).
 
     ``write(path, buffer)``: Blender's pixel buffer (S * S, 4) float32, row 0 at the bottom
-    (``core.dataset.FrameMaps``); for ``.npy`` an (S, S, 3) array, row 0 at the top. PNG values
-    in [0, 1] (8-bit ones are rounded to the nearest level, as Blender stores floats in a byte
-    image), EXR and ``.npy`` float32. Each file goes to a temporary name in its folder first,
-    then is renamed.
+    (``core.dataset.FrameMaps``). PNG values in [0, 1] (8-bit ones are rounded to the nearest
+    level, as Blender stores floats in a byte image), EXR float32 (``fmt``: png8, png16, exr).
+    Each file goes to a temporary name in its folder first, then is renamed.
     """
 
     def __init__(self, size: int, fmt: str):
         self.size, self.fmt = int(size), fmt
-        self._image = None
-        if fmt in ("png8", "png16", "exr"):
-            self._scene = _data_output_scene("PNG" if fmt.startswith("png") else "OPEN_EXR",
-                                             {"png8": "8", "png16": "16", "exr": "32"}[fmt])
-            self._image = bpy.data.images.new("densebody_map_writer", self.size, self.size,
-                                              alpha=False, float_buffer=fmt != "png8")
-            self._image.colorspace_settings.name = "Non-Color"
+        if fmt not in ("png8", "png16", "exr"):
+            raise ValueError(f"MapWriter writes png8, png16 or exr, not {fmt!r}")
+        self._scene = _data_output_scene("PNG" if fmt.startswith("png") else "OPEN_EXR",
+                                         {"png8": "8", "png16": "16", "exr": "32"}[fmt])
+        self._image = bpy.data.images.new("densebody_map_writer", self.size, self.size,
+                                          alpha=False, float_buffer=fmt != "png8")
+        self._image.colorspace_settings.name = "Non-Color"
 
     def write(self, path, buffer) -> None:
         from ..core.files import temporary_name
@@ -182,19 +181,16 @@ class MapWriter:
         if head:
             os.makedirs(head, exist_ok=True)
         ext = os.path.splitext(tail)[1] or ".png"
-        tmp = temporary_name(path) + (ext if self.fmt != "npy" else ".npy")
-        if self.fmt == "npy":
-            np.save(tmp, np.asarray(buffer, np.float32))
+        tmp = temporary_name(path) + ext
+        self._image.pixels.foreach_set(np.ascontiguousarray(buffer, np.float32).reshape(-1))
+        if self.fmt == "png8":
+            # the image's own save: the same bytes as save_render here, 1 ms sooner (no scene
+            # colour management pass)
+            self._image.filepath_raw = tmp
+            self._image.file_format = "PNG"
+            self._image.save()
         else:
-            self._image.pixels.foreach_set(np.ascontiguousarray(buffer, np.float32).reshape(-1))
-            if self.fmt == "png8":
-                # the image's own save: the same bytes as save_render here, 1 ms sooner (no
-                # scene colour management pass)
-                self._image.filepath_raw = tmp
-                self._image.file_format = "PNG"
-                self._image.save()
-            else:
-                self._image.save_render(tmp, scene=self._scene)
+            self._image.save_render(tmp, scene=self._scene)
         os.replace(tmp, path)
 
     def close(self):

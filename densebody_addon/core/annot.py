@@ -98,10 +98,9 @@ class AnnotFile:
             ds = self._dataset(key)
             if ds.size not in (1, n) or (ds.ndim > 1 and ds.size != n):
                 self.fail(key, f"one value or {n} (one per row)", ds.shape)
-        for a in range(0, n, CHUNK):   # names must decode: checked before any work
-            self._names(a, min(n, a + CHUNK))
 
-    def _names(self, a, b):
+    def names(self, a, b):
+        """Image names of rows a:b; undecodable or unsafe names are an AnnotError."""
         raw = self._dataset("imagename")[a:b]
         out = []
         for k, name in enumerate(raw):
@@ -153,7 +152,7 @@ class AnnotFile:
         xy[:, :, 1] = height[:, None] - xy[:, :, 1]
         g3 = gt3d * np.array([1.0, -1.0, -1.0])
         return {"gt2d": xy, "gt3d": g3, "pose": pose, "shape": shape, "height": height,
-                "width": width, "imagename": self._names(a, b), "valid": valid}
+                "width": width, "imagename": self.names(a, b), "valid": valid}
 
 
 def open_annot(path) -> AnnotFile:

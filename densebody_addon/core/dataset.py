@@ -293,7 +293,8 @@ def read_part(out, chunk: int):
 def merge(out, annot_file, options: JobOptions, chunks, producer: dict) -> dict:
     """``annot_convert.npy`` (and mesh.npy / joints.npy) from the parts of every chunk, in h5
     order, plus report.json. Raises JobError naming the missing chunks."""
-    missing = [c for c, _, _ in chunks if read_part(out, c) is None]
+    parts = {c: read_part(out, c) for c, _, _ in chunks}
+    missing = [c for c, part in parts.items() if part is None]
     if missing:
         raise JobError(f"{out}: {len(missing)} of {len(chunks)} chunks are not done yet "
                        f"(first: rows {missing[0] * CHUNK}..); run the remaining shards first")
@@ -303,7 +304,7 @@ def merge(out, annot_file, options: JobOptions, chunks, producer: dict) -> dict:
     names, pose, shape, skipped, reflected = [], [], [], [], []
     kept_total = 0
     for c, a, b in chunks:
-        part = read_part(out, c)
+        part = parts[c]
         rows = annot_file.rows(a, b)
         keep = np.flatnonzero(part["kept"])
         for k, r in enumerate(part["row"]):

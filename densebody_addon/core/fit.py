@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .lbs import rodrigues, topological_order
+from .uvmap import fit_similarity
 
 __all__ = ["FitResult", "fit_maps", "body_jacobian", "initial_guess", "rodrigues_derivative"]
 
@@ -175,23 +176,6 @@ def _apply3(mats, vecs):
 
 
 # ---- initial guess from the lsq vertices ---------------------------------------------------------
-def _procrustes(src, dst, weights=None, with_scale=True):
-    """s, R, t minimising sum w |s R src + t - dst|^2 (proper R)."""
-    w = np.ones(len(src)) if weights is None else weights
-    w = w / w.sum()
-    mu_s, mu_d = w @ src, w @ dst
-    a, b = src - mu_s, dst - mu_d
-    cov = (b * w[:, None]).T @ a
-    u, sing, vt = np.linalg.svd(cov)
-    d = np.ones(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        d[-1] = -1
-    rot = u @ np.diag(d) @ vt
-    var = np.sum(w[:, None] * a * a)
-    s = float(np.sum(sing * d) / var) if with_scale and var > 0 else 1.0
-    return s, rot, mu_d - s * rot @ mu_s
-
-
 TORSO = (0, 3, 6, 9)   # pelvis, spine 1-3: the part that moves least with the pose
 
 
@@ -207,7 +191,7 @@ def initial_guess(body: "_Body", vertices, known=None):
     owner = np.argmax(body.weights, axis=1)
     rest = body.template
     torso = np.isin(owner, TORSO) & known
-    s, rot0, t = _procrustes(rest[torso], x[torso])
+    s, rot0, t, _ = fit_similarity(rest[torso], x[torso])
     seen = (x - t) / s                       # the body in model units, still turned
     nj = body.nj
     world_r = np.empty((nj, 3, 3))
@@ -291,9 +275,6 @@ class _PixelData:
         self.corners = local.reshape(corners.shape)
         self.bary = table.bary[keep].astype(np.float64)
         self.body = body.subset(self.vertices)
-
-    def values(self, flat_map):
-        return flat_map[self.pixel]
 
     def predict(self, x):
         """Pixel values (K, 3) of vertex positions x (V', 3) of ``self.vertices``."""

@@ -189,7 +189,7 @@ def test_panels_draw_in_the_window_of_debian_blender(files, tmp_path):
         picture = images.load_image(shot)
         assert picture.shape[0] == picture.shape[1] == 1280 and picture.std() > 0.05
         if mode == "heat":   # the body in the heat map's colours: strong blues and reds
-            r, g, b = picture[..., 0], picture[..., 1], picture[..., 2]
+            r, b = picture[..., 0], picture[..., 2]
             assert np.sum((b > 0.6) & (r < 0.3)) > 500 and np.sum((r > 0.6) & (b < 0.3)) > 50
         keep = os.environ.get("DENSEBODY_KEEP_SCREENSHOTS")
         if keep:

@@ -9,8 +9,6 @@ import densebody_addon
 from densebody_addon.blender import body
 from densebody_addon.core import uvmap
 
-from .conftest import permuted_body  # noqa: F401  (fixtures of the package)
-
 
 @pytest.fixture
 def addon():

@@ -1,5 +1,4 @@
 """The dataset job without Blender: --format npy runs under plain Python (NumPy, h5py, scipy)."""
-import hashlib
 import json
 import os
 import random
@@ -11,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from densebody_addon.core import align, annot, dataset, posmap, smpl, synthetic, uvmap
+from densebody_addon.core import align, annot, dataset, synthetic, uvmap
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")

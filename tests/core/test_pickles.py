@@ -233,7 +233,7 @@ def test_sparse_csr_and_coo_states_load(tmp_path, rng):
         np.testing.assert_array_equal(pickles.load(path)["m"], dense, err_msg=name)
 
 
-def test_python3_bytes_through_codecs_encode_load(small_body, tmp_path):
+def test_python3_bytes_through_codecs_encode_load():
     """A Python 3 protocol-2 pickle stores array bytes as _codecs.encode(str, 'latin1')."""
     raw = fx.py3_protocol2({"x": np.arange(5.0)})
     assert b"_codecs\nencode" in raw
@@ -265,9 +265,8 @@ def test_reconstructor_of_a_class_that_is_no_stand_in_is_refused():
         pickles.loads(raw)
 
 
-def test_python3_protocol_0_names_copyreg(small_body):
+def test_python3_protocol_0_names_copyreg():
     """Python 3's protocol 0 without fix_imports names copyreg._reconstructor and builtins."""
-    import copyreg
     class Ch:   # noqa: E306 - a class of chumpy's path, pickled by Python 3 itself
         pass
     Ch.__module__, Ch.__qualname__ = "chumpy.ch", "Ch"
@@ -284,7 +283,6 @@ def test_python3_protocol_0_names_copyreg(small_body):
         for k, v in saved.items():
             sys.modules.pop(k) if v is None else sys.modules.__setitem__(k, v)
     assert b"copyreg\n_reconstructor" in raw and b"builtins\nset" in raw
-    assert copyreg   # (the module the pickle names)
     np.testing.assert_array_equal(pickles.loads(raw), np.arange(3.0))
 
 
