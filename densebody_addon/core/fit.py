@@ -83,12 +83,19 @@ class _Body:
         nv = len(self.template)
         self.shapedirs = np.ascontiguousarray(model.shapedirs[ids, :, :nb])  # (V, 3, B)
         self.shapedirs_flat = self.shapedirs.reshape(nv * 3, nb)
+        self.shapedirs32 = self.shapedirs.astype(np.float32)
         pd = model.posedirs[ids]                                         # (V, 3, 9(J-1))
         self.posedirs_flat = np.ascontiguousarray(pd.reshape(nv * 3, -1))
         self.posedirs_by_joint = np.ascontiguousarray(
             pd.reshape(nv * 3, nj - 1, 9).transpose(1, 0, 2))            # (J-1, 3V, 9)
+        self.posedirs_by_joint32 = self.posedirs_by_joint.astype(np.float32)
         self.weights = np.ascontiguousarray(model.weights[ids])          # (V, J)
-        self.subtree_weights_t = np.ascontiguousarray((self.weights @ self.subtree.T).T)
+        self.subtree_weights = self.weights @ self.subtree.T                 # (V, K)
+        self.subtree_weights_t = np.ascontiguousarray(self.subtree_weights.T)
+        import scipy.sparse as sp        # SMPL's weights: at most 4 joints a vertex
+        self.weights_sparse = sp.csr_matrix(self.weights)
+        self.weights_sparse_t = self.weights_sparse.T.tocsr()
+        self.weight_rows = np.repeat(np.arange(nv), np.diff(self.weights_sparse.indptr))
 
     def subset(self, vertices):
         return _Body(self.model, self.nb, vertices)
@@ -247,6 +254,35 @@ def _axis_angle(rot):
     return q[1:] / max(norm, 1e-300) * 2 * np.arctan2(norm, q[0])
 
 
+def _spread_vertices(body, candidates, count, per_joint=24):
+    """About ``count`` of the candidate vertices, spread: evenly over each joint's part (the
+    vertices it weighs most), at least ``per_joint`` of each part, so that no joint's
+    rotation is left to a handful of vertices."""
+    owner = np.argmax(body.weights[candidates], axis=1)
+    share = count / max(len(candidates), 1)
+    picked = []
+    for j in range(body.nj):
+        part = candidates[owner == j]
+        k = min(len(part), max(per_joint, int(round(share * len(part)))))
+        if k:
+            picked.append(part[np.unique(np.linspace(0, len(part) - 1, k).astype(np.int64))])
+    return np.sort(np.concatenate(picked))
+
+
+def _canonical(params, nj):
+    """The same rotations with every axis-angle's angle in [0, pi] (a poorly seen joint can
+    wander past a full turn, where the steps lose their scale)."""
+    r = params[:3 * nj].reshape(nj, 3)
+    angle = np.linalg.norm(r, axis=1)
+    wrap = angle > np.pi
+    if np.any(wrap):
+        params = params.copy()
+        a = angle[wrap]
+        turned = np.mod(a + np.pi, 2 * np.pi) - np.pi          # in [-pi, pi)
+        params[:3 * nj].reshape(nj, 3)[wrap] = r[wrap] * (turned / a)[:, None]
+    return params
+
+
 # ---- the fit -------------------------------------------------------------------------------------
 @dataclass
 class FitResult:
@@ -260,219 +296,325 @@ class FitResult:
     converged: np.ndarray = field(default=None)   # (N,) bool
 
 
-class _PixelData:
-    """Covered pixels of a lookup (or a spread subset): their triangles' corners and weights,
-    over only the vertices they touch (``body``: the model restricted to those)."""
+class _Rows:
+    """Linear observations of the body: rows R (K, V') over only the vertices they touch
+    (``body``: the model restricted to those), observed values R X. ``lumped``: the row sums of
+    R^T R, the diagonal that stands in for it in the Gauss-Newton matrix."""
 
-    def __init__(self, template, size, sample, body):
-        table = template.lookup(size)
-        keep = np.arange(len(table.pixel))
-        if sample is not None and sample < len(keep):
-            keep = np.unique(np.linspace(0, len(keep) - 1, sample).astype(np.int64))
-        self.pixel = table.pixel[keep]
-        corners = template.faces[table.face[keep]]
-        self.vertices, local = np.unique(corners, return_inverse=True)
-        self.corners = local.reshape(corners.shape)
-        self.bary = table.bary[keep].astype(np.float64)
-        self.body = body.subset(self.vertices)
+    def __init__(self, rows, vertices, body):
+        self.rows = rows.tocsr()
+        self.rows_t = self.rows.T.tocsr()
+        self.vertices = vertices
+        self.body = body.subset(vertices)
+        self.lumped = self.rows_t @ (self.rows @ np.ones(self.rows.shape[1]))
 
-    def predict(self, x):
-        """Pixel values (K, 3) of vertex positions x (V', 3) of ``self.vertices``."""
-        b, c = self.bary, self.corners
-        return (b[:, 0, None] * x[c[:, 0]] + b[:, 1, None] * x[c[:, 1]]
-                + b[:, 2, None] * x[c[:, 2]])
-
-    def bind(self, flat_map, robust):
-        """A view of these pixels holding one map's values (maps are fitted on threads)."""
-        bound = copy.copy(self)
-        bound.target = flat_map[self.pixel]
-        bound.robust = robust
-        bound.size = bound.target.size
-        bound.energy = float(np.sum(bound.target * bound.target))
-        return bound
-
-    def evaluate(self, placed):
-        """(loss, state) of placed vertices (V', 3): squared or Huber residuals of the pixels."""
-        r = self.predict(placed) - self.target
-        if self.robust is None:
-            return float(np.sum(r * r)), (r, None)
-        a, k = np.abs(r), self.robust
-        w = np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-        return float(np.sum(np.where(a <= k, r * r, 2 * k * a - k * k))), (r, w)
-
-    def gradient(self, jac, state):
-        return self.normal(jac, state)[1]
-
-    def normal(self, jac, state, chunk=4000):
-        """J^T W J (P, P) and J^T W r (P,) of the pixels, from vertex derivatives (V', 3, P)
-        and the state of :meth:`evaluate`, in chunks of pixels."""
-        res, weights = state
-        npar = jac.shape[2]
-        h, g = np.zeros((npar, npar)), np.zeros(npar)
-        b, c = self.bary, self.corners
-        for a in range(0, len(self.pixel), chunk):
-            sl = slice(a, a + chunk)
-            jp = (b[sl, 0, None, None] * jac[c[sl, 0]] + b[sl, 1, None, None] * jac[c[sl, 1]]
-                  + b[sl, 2, None, None] * jac[c[sl, 2]]).reshape(-1, npar)
-            r = res[sl].reshape(-1)
-            if weights is not None:
-                w = weights[sl].reshape(-1)
-                h += jp.T @ (jp * w[:, None])
-                g += jp.T @ (r * w)
-            else:
-                h += jp.T @ jp
-                g += jp.T @ r
-        return h, g
-
-class _NormalData:
-    """Every covered pixel at once, least squares only: with R the pixel rows (K, V), the
-    Gauss-Newton matrix is sum_c J_c^T N J_c with N = R^T R (V, V) made once, so a round costs
-    sparse products with the vertices instead of a pass of the Jacobian over every pixel.
-    Residuals themselves are R X - m (exact to the last bit near a perfect fit)."""
-
-    def __init__(self, template, size, body):
+    @classmethod
+    def of_pixels(cls, template, size, body):
+        """The covered pixels of the lookup: a map's pixels are R X (barycentric rows)."""
         import scipy.sparse as sp
         table = template.lookup(size)
-        # only the vertices some covered pixel touches (the others do not enter the loss)
-        self.vertices, local = np.unique(template.faces[table.face], return_inverse=True)
-        nv = len(self.vertices)
-        self.rows = sp.csr_matrix((table.bary.astype(np.float64).ravel(),
-                                   (np.repeat(np.arange(len(table.pixel)), 3), local.ravel())),
-                                  shape=(len(table.pixel), nv))
-        self.rows_t = self.rows.T.tocsr()
-        self.normal_matrix = (self.rows_t @ self.rows).tocsr()
-        self.pixel = table.pixel
-        self.body = body.subset(self.vertices)
+        vertices, local = np.unique(template.faces[table.face], return_inverse=True)
+        rows = sp.csr_matrix((table.bary.astype(np.float64).ravel(),
+                              (np.repeat(np.arange(len(table.pixel)), 3), local.ravel())),
+                             shape=(len(table.pixel), len(vertices)))
+        out = cls(rows, vertices, body)
+        out.pixel = table.pixel
+        return out
 
-    def bind(self, flat_map, robust):
-        bound = copy.copy(self)
-        bound.target = flat_map[self.pixel]
-        bound.energy = float(np.sum(bound.target * bound.target))
-        bound.size = bound.target.size
-        return bound
+    @classmethod
+    def of_vertices(cls, vertices, weights, body):
+        """Vertices seen directly, each with a weight (the coarse stage's lsq vertices)."""
+        import scipy.sparse as sp
+        return cls(sp.diags(np.sqrt(weights)), np.asarray(vertices), body)
+
+
+class _Residual:
+    """Observed values (K, 3) against placed vertices: the loss (squares, or Huber's on each
+    row's error vector), dloss/dX / 2 as vertex vectors (V', 3) and the lumped Gauss-Newton
+    weights (V',) (with Huber's, those of the reweighted squares)."""
+
+    def __init__(self, rows, target, robust=None):
+        self.pixels = rows
+        self.target = target
+        self.robust = robust
+        self.size = self.target.size
+        self.energy = float(np.sum(self.target * self.target))
 
     def evaluate(self, placed):
-        r = self.rows @ placed - self.target
-        return float(np.sum(r * r)), r
+        r = self.pixels.rows @ placed - self.target
+        if self.robust is None:
+            return float(np.sum(r * r)), (r, None)
+        e = np.sqrt(np.sum(r * r, axis=1))
+        k = self.robust
+        w = np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
+        return float(np.sum(np.where(e <= k, e * e, 2 * k * e - k * k))), (r, w)
 
-    def gradient(self, jac, res):
-        back = self.rows_t @ res                                          # (V, 3)
-        return np.einsum("vcp,vc->p", jac, back)
-
-    def normal(self, jac, res):
-        npar = jac.shape[2]
-        h, g = np.zeros((npar, npar)), np.zeros(npar)
-        back = self.rows_t @ res                                          # (V, 3)
-        for c in range(3):
-            jc = np.ascontiguousarray(jac[:, c, :])
-            h += jc.T @ (self.normal_matrix @ jc)
-            g += jc.T @ back[:, c]
-        return h, g
+    def vertex_terms(self, state):
+        r, w = state
+        rows = self.pixels
+        if w is None:
+            return rows.rows_t @ r, rows.lumped
+        return rows.rows_t @ (r * w[:, None]), rows.rows_t @ (w * (rows.rows @ np.ones(
+            rows.rows.shape[1])))
 
 
-def _placed_jacobian(body, params, per_axis, with_jacobian=True, blend_terms=True):
+class _Pose:
+    """A body at one parameter vector (pose, betas, scale, translation) with what its
+    derivatives need: rest points, the joints' world transforms, the per-vertex skinning."""
+
+    def __init__(self, body, params, per_axis):
+        nj, nb = body.nj, body.nb
+        self.body, self.per_axis = body, per_axis
+        self.r = params[:3 * nj].reshape(nj, 3)
+        betas = params[3 * nj:3 * nj + nb]
+        k = 3 * nj + nb
+        ns = 3 if per_axis else 1
+        self.scale = np.broadcast_to(params[k:k + ns], (3,)).copy()
+        trans = params[k + ns:k + ns + 3]
+        nv = len(body.template)
+        self.rot = rot = rodrigues(self.r)
+        joints = body.joint_template + body.joint_dirs @ betas
+        feat = (rot[1:] - np.eye(3)).reshape(-1)
+        self.points = body.template + (body.shapedirs_flat @ betas
+                                       + body.posedirs_flat @ feat).reshape(nv, 3)
+        world_r, world_j = np.empty_like(rot), np.empty_like(joints)
+        for j in body.order:
+            p = body.parents[j]
+            if p < 0:
+                world_r[j], world_j[j] = rot[j], joints[j]
+            else:
+                world_r[j] = world_r[p] @ rot[j]
+                world_j[j] = world_j[p] + world_r[p] @ (joints[j] - joints[p])
+        self.world_r, self.world_j = world_r, world_j
+        self.shift = world_j - np.einsum("jab,jb->ja", world_r, joints)
+        self.affine = np.concatenate([world_r, self.shift[:, :, None]], axis=2).reshape(nj, 12)
+        self.blend = (body.weights_sparse @ self.affine).reshape(nv, 3, 4)
+        self.verts = _apply3(self.blend[:, :, :3], self.points) + self.blend[:, :, 3]
+        self.placed = self.verts * self.scale + trans
+        self._derivatives = None
+
+    def derivatives(self):
+        """omega (J, 3c, 3): the world rotation vector of d r[k, c]; dR/dr (J, 3, 3, 3);
+        d shift / d betas (J, 3, B)."""
+        if self._derivatives is None:
+            body, world_r = self.body, self.world_r
+            d_rot = rodrigues_derivative(self.r)
+            parent_r = np.stack([world_r[p] if p >= 0 else np.eye(3) for p in body.parents])
+            omega = _vee(np.einsum("kab,kbdc,ked,kfe->kcaf", parent_r, d_rot, self.rot,
+                                   parent_r))
+            d_joints = body.joint_dirs
+            d_world = np.empty_like(d_joints)
+            for j in body.order:
+                p = body.parents[j]
+                d_world[j] = d_joints[j] if p < 0 else (
+                    d_world[p] + world_r[p] @ (d_joints[j] - d_joints[p]))
+            self._derivatives = omega, d_rot, d_world - world_r @ d_joints
+        return self._derivatives
+
+    def num_params(self):
+        return 3 * self.body.nj + self.body.nb + (3 if self.per_axis else 1) + 3
+
+
+def pose_gradient(pose: "_Pose", q):
+    """J^T q (P,) for vertex vectors q (V, 3) (q = dloss/dX / 2 gives the loss's half
+    gradient), exact and without the Jacobian: every term is a moment of q over the skinning
+    weights. The rigid share of joint k is omega[k, c] . sum_v arm[v, k] x q_v, with the arm
+    a sum over the joints j of k's subtree, so it comes from per-joint moments sum_v w_vj p_v q_v^T."""
+    body = pose.body
     nj, nb = body.nj, body.nb
-    pose, betas = params[:3 * nj], params[3 * nj:3 * nj + nb]
+    qv = q * pose.scale
+    omega, d_rot, d_shift = pose.derivatives()
+    g = np.zeros(pose.num_params())
+    wt = body.weights_sparse_t
+    moment_q = wt @ qv                                                    # (J, 3)
+    outer = (pose.points[:, :, None] * qv[:, None, :]).reshape(-1, 9)
+    moment_pq = pose.world_r @ (wt @ outer).reshape(nj, 3, 3)             # G_j sum w p q^T
+    per_joint = np.stack([moment_pq[:, 1, 2] - moment_pq[:, 2, 1],
+                          moment_pq[:, 2, 0] - moment_pq[:, 0, 2],
+                          moment_pq[:, 0, 1] - moment_pq[:, 1, 0]], axis=-1)
+    per_joint += np.cross(pose.shift, moment_q)
+    z = body.subtree @ per_joint - np.cross(pose.world_j, body.subtree @ moment_q)
+    g[:3 * nj] = np.einsum("kca,ka->kc", omega, z).ravel()
+    # the rest points move with the pose correctives and the betas, turned by the skinning
+    u = np.einsum("vab,va->vb", pose.blend[:, :, :3], qv).ravel()         # blend^T (s q)
+    dfeat = d_rot[1:].reshape(nj - 1, 9, 3)
+    g[3:3 * nj] += np.einsum("kf,kfc->kc", (body.posedirs_flat.T @ u).reshape(nj - 1, 9),
+                             dfeat).ravel()
+    g[3 * nj:3 * nj + nb] = body.shapedirs_flat.T @ u + np.einsum("ja,jab->b", moment_q,
+                                                                  d_shift)
     k = 3 * nj + nb
-    ns = 3 if per_axis else 1
-    scale = params[k:k + ns]
-    trans = params[k + ns:k + ns + 3]
-    verts, jac = body_jacobian(body, pose, betas, with_jacobian, blend_terms)
-    placed = verts * scale + trans
-    if not with_jacobian:
-        return placed, None
-    full = np.zeros((len(verts), 3, len(params)))
-    full[:, :, :k] = jac * (scale[:, None] if per_axis else scale)[None]
-    if per_axis:
-        for c in range(3):
-            full[:, c, k + c] = verts[:, c]
+    if pose.per_axis:
+        g[k:k + 3] = np.sum(pose.verts * q, axis=0)
+        g[k + 3:] = q.sum(axis=0)
     else:
-        full[:, :, k] = verts
-    full[:, :, k + ns:k + ns + 3] = np.eye(3)[None]
-    return placed, full
+        g[k] = np.sum(pose.verts * q)
+        g[k + 1:] = q.sum(axis=0)
+    return g
 
 
-def _lm(data, params, per_axis, max_iter, tol, reuse=1, exact=True):
-    """Levenberg-Marquardt on one map's pixels ``data`` (bound to the map); returns (params,
-    rms, iterations, converged). Damping: Marquardt's scaled diagonal, down 10x after a step
-    that lowers the loss, up 10x until one does; stops when the loss falls by less than
-    ``tol`` (relative).
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
 
-    Cheap rounds first: the Jacobian leaves out the pose correctives' share and is kept for
-    ``reuse`` rounds (only the gradient is remade from the new residuals). A failed step remakes
-    it; so does convergence, and with ``exact`` the rounds go on with the exact Jacobian until
-    they converge with a fresh one: the end point is a true stationary point."""
-    body = data.body
-    lam = 1e-4
-    full = exact and reuse == 1           # steered exactly from the start
-    placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
-    loss, state = data.evaluate(placed)
+
+def _arms(pose: "_Pose"):
+    """(V, J, 3): for each vertex and joint k, x - joint_k of the part of the vertex that k's
+    subtree carries (sum over the joints j below k of w_vj (G_j p_v + t_j - joint_k)), from
+    the skinning weights' nonzeros only (SMPL: at most 4 a vertex)."""
+    import scipy.sparse as sp
+    body = pose.body
+    ws = body.weights_sparse
+    rows, cols = body.weight_rows, ws.indices
+    moved = (np.matmul(pose.world_r[cols], pose.points[rows][:, :, None])[:, :, 0]
+             + pose.shift[cols]) * ws.data[:, None]                      # (nnz, 3)
+    nv = ws.shape[0]
+    arm = np.empty((nv, body.nj, 3))
+    for c in range(3):
+        part = sp.csr_matrix((moved[:, c], ws.indices, ws.indptr), shape=ws.shape)
+        arm[:, :, c] = part @ body.subtree.T - body.subtree_weights * pose.world_j[:, c]
+    return arm
+
+
+def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
+    """J^T diag(weights) J (P, P) over the vertices (each weight on all 3 coordinates): the
+    Gauss-Newton matrix with R^T R lumped to its row sums (R's rows sum to one; measured: its
+    eigenvalues against the true one's within 0.92-1.0). The rigid pose share never forms the
+    (V, 3, 72) Jacobian: it is [arm]x omega, so its block is omega^T T(A^T W A) omega from the
+    arms A (V, 72), and its coupling to the other columns an epsilon contraction of A^T W E.
+    ``blend_terms=False`` leaves the pose correctives' share out (a third of the cost; the
+    matrix of the first, far steps)."""
+    body = pose.body
+    nj, nb = body.nj, body.nb
+    nv = len(body.template)
+    npar = pose.num_params()
+    omega, d_rot, d_shift = pose.derivatives()
+    scale = pose.scale
+    arm = _arms(pose).reshape(nv, 3 * nj)
+    # the other columns, ordinary, from parameter `first` on: pose correctives (3..3J), betas,
+    # scale, shift; float32 (an approximate matrix either way; half the memory traffic)
+    first = 3 if blend_terms else 3 * nj
+    ne = npar - first
+    other = np.empty((nv, 3, ne), np.float32)
+    blend_rot = (pose.blend[:, :, :3] * scale[None, :, None]).astype(np.float32)
+    k = 0
+    if blend_terms:
+        dfeat = d_rot[1:].reshape(nj - 1, 9, 3).astype(np.float32)
+        dpoints = np.empty((nv * 3, nj - 1, 3), np.float32)               # (3V, J-1, 3c)
+        np.matmul(body.posedirs_by_joint32, dfeat, out=dpoints.transpose(1, 0, 2))
+        dpoints = dpoints.reshape(nv, 3, -1)
+        k = 3 * nj - 3
+        other[:, :, :k] = np.matmul(blend_rot, dpoints)
+    other[:, :, k:k + nb] = np.matmul(blend_rot, body.shapedirs32) + (
+        body.weights_sparse @ d_shift.reshape(nj, 3 * nb)).reshape(nv, 3, nb) * scale[
+            None, :, None]
+    k += nb
+    other[:, :, k:] = 0.0
+    if pose.per_axis:
+        for c in range(3):
+            other[:, c, k + c] = pose.verts[:, c]
+        k += 3
+    else:
+        other[:, :, k] = pose.verts
+        k += 1
+    other[:, :, k:] = np.eye(3)[None]
+    flat = other.reshape(nv * 3, ne)
+    weighted = flat * np.repeat(weights.astype(np.float32), 3)[:, None]
+    h = np.zeros((npar, npar))
+    h[first:, first:] = flat.T @ weighted
+    # rigid x rigid: sum_m D_m C[k,c,m,b] M[(k,b),(l,d)] C[l,e,m,d], C = [omega_kc]x, D = s^2
+    moment = (arm.T @ (arm * weights[:, None])).reshape(nj, 3, nj, 3)
+    cross_mat = np.einsum("mab,kca->kcmb", _LEVI_CIVITA, omega)           # (J, 3c, 3m, 3b)
+    h[:3 * nj, :3 * nj] += np.einsum("m,kcmb,kbld,lemd->kcle", scale * scale, cross_mat,
+                                     moment, cross_mat, optimize=True).reshape(3 * nj, 3 * nj)
+    # rigid x other: omega[k, c] . sum_v w_v arm[v, k] x (s * other_v)
+    scaled = (weighted.reshape(nv, 3, ne) * scale[None, :, None].astype(np.float32)).reshape(
+        nv, 3 * ne)
+    arm_other = (arm.astype(np.float32).T @ scaled).reshape(nj, 3, 3, ne).astype(np.float64)
+    coupling = np.einsum("kca,abg,kbge->kce", omega, _LEVI_CIVITA, arm_other).reshape(3 * nj, ne)
+    h[:3 * nj, first:] += coupling
+    h[first:, :3 * nj] += coupling.T
+    return h
+
+
+def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0):
+    """Levenberg-Marquardt on one map with the exact loss and gradient at every step and the
+    lumped Gauss-Newton matrix, remade after every step that moved far and kept for up to
+    ``reuse`` small ones (the gradient is exact, so an older matrix only slows convergence; it
+    does not move the end point). Damping: Marquardt's scaled diagonal, down 5x after a step
+    that lowers the loss, up 10x until one does (an older matrix is remade first). Stops when
+    the Newton decrement g^T H^-1 g (what a full step would still remove) is under ``tol`` of
+    the loss, or the fit is exact, or no step lowers the loss.
+    Returns (params, rms, iterations, converged)."""
+    body = residual.pixels.body
+    pose = _Pose(body, params, per_axis)
+    loss, state = residual.evaluate(pose.placed)
+    q, weights = residual.vertex_terms(state)
+    g = pose_gradient(pose, q)
+    h, age = lumped_hessian(pose, weights), 0
+    lam = 1e-3
     converged = False
-    it, gain = 0, np.inf
-    fresh, h = True, None
+    it = slow = 0
     for it in range(1, max_iter + 1):
-        if fresh or h is None:
-            h, g = data.normal(jac, state)
-        else:
-            g = data.gradient(jac, state)
         diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
+        try:
+            decrement = float(g @ np.linalg.solve(h + 1e-12 * np.diag(diag), g))
+        except np.linalg.LinAlgError:
+            decrement = np.inf
+        if decrement <= tol * loss or loss <= 1e-24 * residual.energy:
+            converged = True
+            break
         improved = False
-        for _ in range(12):
+        for _ in range(16):
             try:
                 step = np.linalg.solve(h + lam * np.diag(diag), -g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            trial = params + step
-            placed_t, _ = _placed_jacobian(body, trial, per_axis, with_jacobian=False)
-            loss_t, state_t = data.evaluate(placed_t)
+            trial = _Pose(body, params + step, per_axis)
+            loss_t, state_t = residual.evaluate(trial.placed)
             if loss_t < loss:
                 improved = True
                 break
-            lam *= 10
+            if age:                   # an older matrix: remake it before more damping
+                h, age = lumped_hessian(pose, weights), 0
+                diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
+            else:
+                lam *= 10
         if not improved:
-            if not fresh or (exact and not full):   # stale or inexact: remake, try again
-                full = full or exact
-                placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
-                fresh = True
-                continue
-            converged = True      # no step lowers the loss: a minimum (to rounding)
+            converged = True          # no step lowers the loss: a minimum (to rounding)
             break
-        gain = (loss - loss_t) / max(loss, 1e-300)
-        params, loss, state = trial, loss_t, state_t
-        lam = max(lam / 10, 1e-12)
-        done = gain < tol or loss <= 1e-24 * data.energy   # no more to gain, or an exact fit
-        if done and fresh and (full or not exact):
+        gain = (loss - loss_t) / loss
+        slow = slow + 1 if gain < slow_gain else 0
+        params, pose, loss, state = _canonical(params + step, body.nj), trial, loss_t, state_t
+        if slow >= 3:               # three steps in a row that gain less than slow_gain
             converged = True
             break
-        if done and exact:
-            full = True
-        fresh = done or it % reuse == 0
-        if fresh:
-            placed, jac = _placed_jacobian(body, params, per_axis, blend_terms=full)
-    # out of rounds but nearly stationary (the last step gained < 0.01%): converged too
-    return params, float(np.sqrt(loss / max(data.size, 1))), it, converged or gain < 1e-4
+        lam = max(lam / 5, 1e-9)
+        q, weights = residual.vertex_terms(state)
+        g = pose_gradient(pose, q)
+        age += 1
+        if gain > 0.01 or age >= reuse:
+            h, age = lumped_hessian(pose, weights), 0
+    return params, float(np.sqrt(loss / max(residual.size, 1))), it, converged
 
 
-# covered pixels of the rounds before the ones on every pixel: one cheap stage, then every
-# pixel through the normal matrix (measured: a 6,000-pixel middle stage cost 1.5x for nothing)
-STAGES = (1500,)
+def _placed(body, params, per_axis):
+    return _Pose(body, np.asarray(params, np.float64), per_axis).placed
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, stages=STAGES, max_iter=40, polish=14, init=None, tol=1e-9,
-             threads=None):
+             num_betas=10, max_iter=60, init=None, tol=1e-4, reuse=3, coarse=1500,
+             coarse_tol=1e-3):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
     maps: (N, S, S, 3) metric maps (any units: image pixels, metres, ...) or
     :class:`posmap.EncodedMaps` (decoded first); ``per_axis_scale``: a scale per axis (maps
     whose per-axis box encoding was lost, as DenseBody's own predictions are); ``robust``:
-    Huber threshold in map units (outliers such as background bleed), None for least squares;
-    ``stages``: covered pixels (spread over the layout) of the first rounds, after which up to
-    ``polish`` rounds use them all. ``init``: (pose (N, 72), betas (N, B), scale, translation)
-    to start from instead of the built-in guess (lsq resample, Procrustes, joint chain).
-    ``threads``: maps fitted at once on threads (default 1: measured here, two threads ran
-    1.5x slower than one, NumPy's small operations holding the GIL and BLAS on both cores).
+    Huber threshold on each pixel's error (map units; outliers such as background bleed), None
+    for least squares. ``init``: (pose (N, 72), betas (N, B), scale, translation) to start from
+    instead of the built-in guess (lsq resample, Procrustes, joint chain). ``tol``: the Newton
+    decrement (the loss a full Gauss-Newton step would still remove) relative to the loss at
+    which a fit stops; ``reuse``: steps between remakes of the Gauss-Newton matrix.
     Returns a :class:`FitResult`; ``vertices`` are X = scale * V(pose, betas) + translation.
     """
     from .posmap import EncodedMaps
@@ -492,52 +634,45 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     if not np.all(np.isfinite(m)):
         raise ValueError("maps hold NaN or inf values")
     body = _Body(model, num_betas)
-    rounds = [(_PixelData(template, size, k, body), max_iter) for k in stages]
-    rounds.append((_PixelData(template, size, None, body) if robust is not None else
-                   _NormalData(template, size, body), polish))
+    pixels = _Rows.of_pixels(template, size, body)
     nj, nb = body.nj, body.nb
     ns = 3 if per_axis_scale else 1
-    n = len(m)
-    out = {k: [] for k in ("pose", "betas", "scale", "trans", "verts", "rms", "it", "ok")}
     if init is None:
         from . import resample as rs
         guess = template.resample(m.astype(np.float32), size, method="lsq")
         known = template._least_squares(size, rs.EXACT_LAM).determined
-    def one(k):
-        flat = m[k].reshape(-1, 3)
+        # the coarse stage: a spread subset of the determined vertices, weighted by their
+        # share of the pixels
+        weight = np.zeros(template.num_vertices)
+        weight[pixels.vertices] = pixels.lumped
+        coarse_ids = _spread_vertices(body, np.flatnonzero(known & (weight > 0)), coarse)
+        coarse_rows = _Rows.of_vertices(coarse_ids, weight[coarse_ids], body)
+    out = {k: [] for k in ("pose", "betas", "scale", "trans", "verts", "rms", "it", "ok")}
+    for k in range(len(m)):
         if init is None:
             pose0, s0, t0 = initial_guess(body, guess[k], known)
             betas0 = np.zeros(nb)
         else:
             pose0, betas0 = np.asarray(init[0][k], float), np.asarray(init[1][k], float)[:nb]
             s0, t0 = init[2][k], np.asarray(init[3][k], float)
-        params = np.concatenate([pose0, betas0, np.broadcast_to(np.asarray(s0, float),
-                                                                  (ns,)), t0])
-        total = 0
-        for data, iters in rounds:
-            params, rms, it, ok = _lm(data.bind(flat, robust), params, per_axis_scale,
-                                      iters, tol, reuse=1 if data is rounds[0][0] else 4,
-                                      exact=data is rounds[-1][0])
-            total += it
-        return params, rms, total, ok
-
-    workers = 1 if threads is None else max(1, min(n, int(threads)))
-    if workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(workers) as pool:
-            results = list(pool.map(one, range(n)))
-    else:
-        results = [one(k) for k in range(n)]
-    for params, rms, total, ok in results:
-        placed, _ = _placed_jacobian(body, params, per_axis_scale, with_jacobian=False)
+        params = np.concatenate([pose0, betas0, np.broadcast_to(np.asarray(s0, float), (ns,)),
+                                 t0])
+        it0 = 0
+        if init is None and coarse:
+            seen_values = coarse_rows.rows @ guess[k][coarse_ids].astype(np.float64)
+            params, _, it0, _ = _solve(_Residual(coarse_rows, seen_values), params,
+                                       per_axis_scale, max_iter, coarse_tol, reuse)
+        residual = _Residual(pixels, m[k].reshape(-1, 3)[pixels.pixel], robust)
+        params, rms, it, ok = _solve(residual, params, per_axis_scale, max_iter, tol, reuse)
+        it += it0
         out["pose"].append(params[:3 * nj])
         out["betas"].append(params[3 * nj:3 * nj + nb])
         sc = params[3 * nj + nb:3 * nj + nb + ns]
         out["scale"].append(sc if per_axis_scale else sc[0])
         out["trans"].append(params[3 * nj + nb + ns:])
-        out["verts"].append(placed)
+        out["verts"].append(_placed(body, params, per_axis_scale))
         out["rms"].append(rms)
-        out["it"].append(total)
+        out["it"].append(it)
         out["ok"].append(ok)
     return FitResult(np.array(out["pose"]), np.array(out["betas"]), np.array(out["scale"]),
                      np.array(out["trans"]), np.array(out["verts"]), np.array(out["rms"]),
