@@ -535,13 +535,44 @@ def fit_section(body):
               f"256: the residual reached the noise level (rms < 1.05 x 2 mm) on {reached} "
               f"({reached / wide_n:.1%}); mean vertex error median {np.median(errors):.2f} mm, "
               f"99th percentile {np.percentile(errors, 99):.2f} mm, worst {errors.max():.1f} mm; "
-              f"{wide_time:.2f} s a map (batches of 20, one thread)."]
+              f"{wide_time:.2f} s a map (batches of 20, one process)."]
+    # throughput on a batch, against the textbook fit (exact Jacobian, same start), same maps
+    from baseline_fit import textbook_fit
+    batch = 20
+    rng = np.random.default_rng(5)
+    bpose = rng.normal(size=(batch, 72)) * 0.3
+    bpose[:, :3] = rng.normal(size=(batch, 3)) * 1.2
+    bverts = model.forward(bpose, rng.normal(size=(batch, 10)), dtype=np.float64).vertices
+    bmaps = np.ascontiguousarray(t.position_map(bverts, 256))
+    bmaps = bmaps + 0.005 * rng.normal(size=bmaps.shape)
+    fit.fit_maps(model, t, bmaps[:2], 256)                       # lookups, resamplers made
+    speed = {}
+    for label, call in (("ours, 1 process", lambda: fit.fit_maps(model, t, bmaps, 256).vertices),
+                        ("ours, 2 workers", lambda: fit.fit_maps(model, t, bmaps, 256,
+                                                                  workers=2).vertices),
+                        ("textbook LM (exact Jacobian)",
+                         lambda: textbook_fit(model, t, bmaps[:4], 256))):
+        count = 4 if label.startswith("textbook") else batch
+        times = []
+        for _ in range(2):
+            start = time.perf_counter()
+            fitted = call()
+            times.append(time.perf_counter() - start)
+        err = np.linalg.norm(fitted - bverts[:count], axis=2).mean() * 1000
+        speed[label] = (count / min(times), err)
+    base = speed["textbook LM (exact Jacobian)"][0]
+    lines += ["", f"Throughput at 256, 5 mm noise, a batch of {batch} maps (best of 2; the "
+              "textbook fit on 4 of them):", "",
+              "| fit | maps/s | x textbook | mean error (mm) |", "|---|---:|---:|---:|"]
+    for label, (rate, err) in speed.items():
+        lines.append(f"| {label} | {rate:.2f} | {rate / base:.1f} | {err:.3f} |")
+    batch_rate = speed["ours, 2 workers"][0]
     e5, t5 = floors[(256, "noise 5 mm")]
     e8, _ = floors[(256, "png8")]
     lines += ["", f"Goals at 256: 5 mm noise <= 1 mm mean ({e5:.2f}: "
               f"{'met' if e5 <= 1 else 'NOT met'}); png8 <= 0.5 mm ({e8:.2f}: "
-              f"{'met' if e8 <= 0.5 else 'NOT met'}); >= 10 maps/s ({1 / t5:.1f} maps/s, one "
-              f"batch of 4, one thread: {'met' if 1 / t5 >= 10 else 'NOT met'}); "
+              f"{'met' if e8 <= 0.5 else 'NOT met'}); >= 10 maps/s ({batch_rate:.1f} maps/s, a "
+              f"batch of {batch} on 2 workers: {'met' if batch_rate >= 10 else 'NOT met'}); "
               "one map under a second "
               f"({t5:.2f} s: {'met' if t5 < 1 else 'NOT met'}); converges on >= 99% of wide "
               f"poses ({reached / wide_n:.1%}: {'met' if reached >= 0.99 * wide_n else 'NOT met'})."]

@@ -3,6 +3,7 @@ back to bodies and parameters.
 
     python blender_scripts/fit_maps.py --template T.npz --smpl MODEL --maps a.png b.exr c.npy
         --out fits.npz [--size S] [--per-axis-scale] [--robust K] [--meshes DIR] [--mesh-format obj|ply]
+        [--workers N]
     blender -b -P blender_scripts/fit_maps.py -- (the same arguments)
 
 Maps: .npy / .exr hold values as they are (metres, image pixels...); a PNG (or any map) with
@@ -92,7 +93,11 @@ def main(argv=None):
     p.add_argument("--robust", type=float, help="Huber threshold in map units")
     p.add_argument("--meshes", help="folder for the fitted meshes (Blender's exporters)")
     p.add_argument("--mesh-format", default="obj", choices=["obj", "ply"])
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes sharing the maps (default: one a core)")
     args = p.parse_args(script_argv(argv))
+    if args.workers < 1:
+        fail(f"--workers {args.workers}: expected 1 or more")
     from densebody_addon.core import fit, smpl
     from densebody_addon.core.files import save_npz
     from densebody_addon.core.uvmap import TemplateError, UVTemplate
@@ -125,7 +130,7 @@ def main(argv=None):
         fail(f"{args.maps[int(np.flatnonzero(~np.isfinite(maps).all(axis=(1, 2, 3)))[0])]}: "
              "holds NaN or inf values")
     res = fit.fit_maps(model, template, maps, size, per_axis_scale=args.per_axis_scale,
-                       robust=args.robust)
+                       robust=args.robust, workers=args.workers)
     save_npz(args.out, {"pose": res.pose, "betas": res.betas, "scale": res.scale,
                         "translation": res.translation, "residual": res.residual,
                         "iterations": res.iterations, "converged": res.converged,

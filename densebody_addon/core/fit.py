@@ -457,6 +457,13 @@ _LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
 _LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
 
 
+def _gram(a):
+    """a^T a of a float32 (K, n) matrix: BLAS's syrk (half of a general product's work)."""
+    from scipy.linalg.blas import ssyrk
+    upper = ssyrk(1.0, a.T, trans=0)    # a.T is Fortran-ordered: no copy; upper triangle
+    return np.triu(upper) + np.triu(upper, 1).T
+
+
 def _arms(pose: "_Pose"):
     """(V, J, 3): for each vertex and joint k, x - joint_k of the part of the vertex that k's
     subtree carries (sum over the joints j below k of w_vj (G_j p_v + t_j - joint_k)), from
@@ -518,9 +525,11 @@ def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
         k += 1
     other[:, :, k:] = np.eye(3)[None]
     flat = other.reshape(nv * 3, ne)
-    weighted = flat * np.repeat(weights.astype(np.float32), 3)[:, None]
+    root = np.repeat(np.sqrt(weights).astype(np.float32), 3)[:, None]
+    weighted = flat * root
     h = np.zeros((npar, npar))
-    h[first:, first:] = flat.T @ weighted
+    h[first:, first:] = _gram(weighted)
+    weighted *= root
     # rigid x rigid: sum_m D_m C[k,c,m,b] M[(k,b),(l,d)] C[l,e,m,d], C = [omega_kc]x, D = s^2
     moment = (arm.T @ (arm * weights[:, None])).reshape(nj, 3, nj, 3)
     cross_mat = np.einsum("mab,kca->kcmb", _LEVI_CIVITA, omega)           # (J, 3c, 3m, 3b)
@@ -536,7 +545,8 @@ def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
     return h
 
 
-def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0):
+def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, slow_steps=3,
+           far=0.01, blend_terms=True):
     """Levenberg-Marquardt on one map with the exact loss and gradient at every step and the
     lumped Gauss-Newton matrix, remade after every step that moved far and kept for up to
     ``reuse`` small ones (the gradient is exact, so an older matrix only slows convergence; it
@@ -550,7 +560,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0):
     loss, state = residual.evaluate(pose.placed)
     q, weights = residual.vertex_terms(state)
     g = pose_gradient(pose, q)
-    h, age = lumped_hessian(pose, weights), 0
+    h, age = lumped_hessian(pose, weights, blend_terms), 0
     lam = 1e-3
     converged = False
     it = slow = 0
@@ -576,7 +586,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0):
                 improved = True
                 break
             if age:                   # an older matrix: remake it before more damping
-                h, age = lumped_hessian(pose, weights), 0
+                h, age = lumped_hessian(pose, weights, blend_terms), 0
                 diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
             else:
                 lam *= 10
@@ -586,15 +596,15 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0):
         gain = (loss - loss_t) / loss
         slow = slow + 1 if gain < slow_gain else 0
         params, pose, loss, state = _canonical(params + step, body.nj), trial, loss_t, state_t
-        if slow >= 3:               # three steps in a row that gain less than slow_gain
+        if slow >= slow_steps:      # steps in a row that each gained less than slow_gain
             converged = True
             break
         lam = max(lam / 5, 1e-9)
         q, weights = residual.vertex_terms(state)
         g = pose_gradient(pose, q)
         age += 1
-        if gain > 0.01 or age >= reuse:
-            h, age = lumped_hessian(pose, weights), 0
+        if gain > far or age >= reuse:
+            h, age = lumped_hessian(pose, weights, blend_terms), 0
     return params, float(np.sqrt(loss / max(residual.size, 1))), it, converged
 
 
@@ -603,8 +613,8 @@ def _placed(body, params, per_axis):
 
 
 def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None,
-             num_betas=10, max_iter=60, init=None, tol=1e-4, reuse=3, coarse=1500,
-             coarse_tol=1e-3):
+             num_betas=10, max_iter=60, init=None, tol=1e-4, reuse=3, coarse=800,
+             coarse_tol=1e-3, workers=1):
     """Fit SMPL's pose, betas, scale and translation to position maps.
 
     maps: (N, S, S, 3) metric maps (any units: image pixels, metres, ...) or
@@ -612,9 +622,11 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     whose per-axis box encoding was lost, as DenseBody's own predictions are); ``robust``:
     Huber threshold on each pixel's error (map units; outliers such as background bleed), None
     for least squares. ``init``: (pose (N, 72), betas (N, B), scale, translation) to start from
-    instead of the built-in guess (lsq resample, Procrustes, joint chain). ``tol``: the Newton
-    decrement (the loss a full Gauss-Newton step would still remove) relative to the loss at
-    which a fit stops; ``reuse``: steps between remakes of the Gauss-Newton matrix.
+    instead of the built-in guess (lsq resample, Procrustes, joint chain, then a coarse fit to
+    ``coarse`` spread lsq vertices). ``tol``: the Newton decrement (the loss a full
+    Gauss-Newton step would still remove) relative to the loss at which a fit stops;
+    ``reuse``: small steps between remakes of the Gauss-Newton matrix. ``workers``: processes
+    that share the maps (forked, where the platform forks; one BLAS thread each).
     Returns a :class:`FitResult`; ``vertices`` are X = scale * V(pose, betas) + translation.
     """
     from .posmap import EncodedMaps
@@ -633,47 +645,134 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
                          f"{model.num_vertices}: not the same body")
     if not np.all(np.isfinite(m)):
         raise ValueError("maps hold NaN or inf values")
+    job = _FitJob(model, template, m, size, per_axis_scale, robust, num_betas, max_iter, init,
+                  tol, reuse, coarse, coarse_tol)
+    results = _run(job, len(m), workers)
+    nj, nb, ns = job.body.nj, job.body.nb, job.ns
+    params = np.array([r[0] for r in results]).reshape(len(m), -1)
+    scale = params[:, 3 * nj + nb:3 * nj + nb + ns]
+    return FitResult(params[:, :3 * nj], params[:, 3 * nj:3 * nj + nb],
+                     scale if per_axis_scale else scale[:, 0], params[:, 3 * nj + nb + ns:],
+                     np.array([_placed(job.body, p, per_axis_scale) for p in params]),
+                     np.array([r[1] for r in results]), np.array([r[2] for r in results]),
+                     np.array([r[3] for r in results]))
+
+
+def _model_rows(model, template, size, num_betas):
+    """(_Body, pixel _Rows) of a model and a template's lookup, kept on the template for the
+    next call with the same model (a training loop fits batch after batch)."""
+    cache = template.__dict__.setdefault("_fit_buffers", {})
+    key = (size, num_betas)
+    hit = cache.get(key)
+    if hit is not None and hit[0] is model and hit[1] is template.lookup(size):
+        return hit[2], hit[3]
     body = _Body(model, num_betas)
-    pixels = _Rows.of_pixels(template, size, body)
-    nj, nb = body.nj, body.nb
-    ns = 3 if per_axis_scale else 1
-    if init is None:
-        from . import resample as rs
-        guess = template.resample(m.astype(np.float32), size, method="lsq")
-        known = template._least_squares(size, rs.EXACT_LAM).determined
-        # the coarse stage: a spread subset of the determined vertices, weighted by their
-        # share of the pixels
-        weight = np.zeros(template.num_vertices)
-        weight[pixels.vertices] = pixels.lumped
-        coarse_ids = _spread_vertices(body, np.flatnonzero(known & (weight > 0)), coarse)
-        coarse_rows = _Rows.of_vertices(coarse_ids, weight[coarse_ids], body)
-    out = {k: [] for k in ("pose", "betas", "scale", "trans", "verts", "rms", "it", "ok")}
-    for k in range(len(m)):
+    rows = _Rows.of_pixels(template, size, body)
+    cache[key] = (model, template.lookup(size), body, rows)
+    return body, rows
+
+
+class _FitJob:
+    """What every map's fit shares, made once (before workers fork): the model's buffers,
+    the pixel rows, the lsq guess and the coarse stage's vertices."""
+
+    def __init__(self, model, template, maps, size, per_axis, robust, num_betas, max_iter,
+                 init, tol, reuse, coarse, coarse_tol):
+        self.maps, self.per_axis, self.robust, self.init = maps, per_axis, robust, init
+        self.max_iter, self.tol, self.reuse = max_iter, tol, reuse
+        self.coarse, self.coarse_tol = coarse, coarse_tol
+        self.body, self.pixels = body, pixels = _model_rows(model, template, size, num_betas)
+        self.ns = 3 if per_axis else 1
         if init is None:
-            pose0, s0, t0 = initial_guess(body, guess[k], known)
+            from . import resample as rs
+            self.guess = template.resample(maps.astype(np.float32), size, method="lsq")
+            self.known = template._least_squares(size, rs.EXACT_LAM).determined
+            # the coarse stage: spread determined vertices, weighted by their share of pixels
+            weight = np.zeros(template.num_vertices)
+            weight[pixels.vertices] = pixels.lumped
+            self.coarse_ids = _spread_vertices(body, np.flatnonzero(self.known & (weight > 0)),
+                                               coarse)
+            self.coarse_rows = _Rows.of_vertices(self.coarse_ids, weight[self.coarse_ids], body)
+
+    def solve(self, k):
+        """(params, rms, iterations, converged) of map k."""
+        nb = self.body.nb
+        if self.init is None:
+            pose0, s0, t0 = initial_guess(self.body, self.guess[k], self.known)
             betas0 = np.zeros(nb)
         else:
-            pose0, betas0 = np.asarray(init[0][k], float), np.asarray(init[1][k], float)[:nb]
-            s0, t0 = init[2][k], np.asarray(init[3][k], float)
-        params = np.concatenate([pose0, betas0, np.broadcast_to(np.asarray(s0, float), (ns,)),
-                                 t0])
+            pose0 = np.asarray(self.init[0][k], float)
+            betas0 = np.asarray(self.init[1][k], float)[:nb]
+            s0, t0 = self.init[2][k], np.asarray(self.init[3][k], float)
+        params = np.concatenate([pose0, betas0,
+                                 np.broadcast_to(np.asarray(s0, float), (self.ns,)), t0])
         it0 = 0
-        if init is None and coarse:
-            seen_values = coarse_rows.rows @ guess[k][coarse_ids].astype(np.float64)
-            params, _, it0, _ = _solve(_Residual(coarse_rows, seen_values), params,
-                                       per_axis_scale, max_iter, coarse_tol, reuse)
-        residual = _Residual(pixels, m[k].reshape(-1, 3)[pixels.pixel], robust)
-        params, rms, it, ok = _solve(residual, params, per_axis_scale, max_iter, tol, reuse)
-        it += it0
-        out["pose"].append(params[:3 * nj])
-        out["betas"].append(params[3 * nj:3 * nj + nb])
-        sc = params[3 * nj + nb:3 * nj + nb + ns]
-        out["scale"].append(sc if per_axis_scale else sc[0])
-        out["trans"].append(params[3 * nj + nb + ns:])
-        out["verts"].append(_placed(body, params, per_axis_scale))
-        out["rms"].append(rms)
-        out["it"].append(it)
-        out["ok"].append(ok)
-    return FitResult(np.array(out["pose"]), np.array(out["betas"]), np.array(out["scale"]),
-                     np.array(out["trans"]), np.array(out["verts"]), np.array(out["rms"]),
-                     np.array(out["it"]), np.array(out["ok"]))
+        if self.init is None and self.coarse:
+            seen = self.coarse_rows.rows @ self.guess[k][self.coarse_ids].astype(np.float64)
+            # a start for the full fit only: stops at the first step that gains under 1%
+            params, _, it0, _ = _solve(_Residual(self.coarse_rows, seen), params,
+                                       self.per_axis, self.max_iter, self.coarse_tol,
+                                       self.reuse, slow_gain=0.01, slow_steps=1)
+        residual = _Residual(self.pixels, self.maps[k].reshape(-1, 3)[self.pixels.pixel],
+                             self.robust)
+        params, rms, it, ok = _solve(residual, params, self.per_axis, self.max_iter, self.tol,
+                                     self.reuse)
+        return params, rms, it + it0, ok
+
+
+def _run(job, n, workers):
+    """Every map's fit, in order: here, or on ``workers`` forked processes, each with a
+    contiguous share of the maps. Plain fork and a pipe of raw float64 rows (no pickles, no
+    multiprocessing: its pool's exit hooks crash Blender 3.4 at quit when forked from it)."""
+    import os
+    workers = max(1, min(int(workers or 1), n))
+    if workers == 1 or not hasattr(os, "fork"):
+        return [job.solve(k) for k in range(n)]
+    children = []
+    try:
+        for share in np.array_split(np.arange(n), workers):
+            read_end, write_end = os.pipe()
+            pid = os.fork()
+            if pid == 0:                                  # the worker
+                os.close(read_end)
+                _work_share(job, share, write_end)        # never returns
+            os.close(write_end)
+            children.append((pid, read_end, share))
+        results, errors = [], []
+        for pid, read_end, share in children:
+            with os.fdopen(read_end, "rb") as fh:
+                data = fh.read()
+            os.waitpid(pid, 0)
+            if data[:1] != b"R":
+                errors.append(data[1:].decode("utf-8", "replace") or "worker died")
+                continue
+            rows = np.frombuffer(data[1:], np.float64).reshape(len(share), -1)
+            results += [(r[:-3].copy(), float(r[-3]), int(r[-2]), bool(r[-1])) for r in rows]
+        children = []
+    finally:
+        for pid, read_end, _ in children:                # interrupted: leave no worker behind
+            try:
+                os.kill(pid, 9)
+                os.waitpid(pid, 0)
+            except OSError:
+                pass
+    if errors:
+        raise RuntimeError(f"a fit worker failed: {errors[0]}")
+    return results
+
+
+def _work_share(job, share, write_end):
+    import os
+    code = 0
+    try:
+        from .blas import set_threads
+        set_threads(1)
+        rows = [np.concatenate([p, [rms, it, ok]]) for p, rms, it, ok in map(job.solve, share)]
+        data = b"R" + np.array(rows, np.float64).tobytes()
+    except BaseException as exc:                          # reported by the parent
+        data, code = b"E" + f"{type(exc).__name__}: {exc}".encode(), 1
+    try:
+        with os.fdopen(write_end, "wb") as fh:
+            fh.write(data)
+    finally:
+        os._exit(code)

@@ -1,10 +1,11 @@
 """blender_scripts/fit_maps.py: map files back to SMPL parameters and meshes."""
 import numpy as np
+import pytest
 
 from densebody_addon.blender import images
 from densebody_addon.core import uvmap
 
-from .conftest import run_script
+from .conftest import BLENDER, run_script
 
 
 def test_fit_maps_command(job_inputs, small_model, tmp_path):
@@ -40,3 +41,32 @@ def test_fit_maps_bad_input(job_inputs, tmp_path):
         assert res.returncode == 2 and message in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "out.npz").exists()
+
+
+@pytest.mark.skipif(BLENDER is None, reason="no blender binary")
+def test_fit_maps_workers_inside_blender(job_inputs, small_model, tmp_path):
+    """Under `blender -b -P` the workers are forks of Blender itself (Debian's 3.4.1: another
+    NumPy and BLAS than the venv's): the fits one venv process gives, and a clean quit (a
+    multiprocessing pool forked from Blender crashed it at exit)."""
+    t = uvmap.UVTemplate.load(job_inputs["template"])
+    rng = np.random.default_rng(9)
+    betas = rng.normal(size=(3, 10))
+    verts = small_model.forward(rng.normal(size=(3, 72)) * 0.25, betas,
+                                dtype=np.float64).vertices
+    paths = []
+    for k in range(3):
+        paths.append(tmp_path / f"m{k}.npy")
+        np.save(paths[-1], t.position_map(verts[k], 96))
+    common = ["--template", job_inputs["template"], "--smpl", job_inputs["model"], "--size",
+              96, "--maps", *paths]
+    one = run_script("fit_maps.py", *common, "--out", tmp_path / "one.npz", "--workers", 1)
+    two = run_script("fit_maps.py", *common, "--out", tmp_path / "two.npz", "--workers", 2,
+                     blender=True)
+    assert one.returncode == 0, one.stderr[-2000:]
+    assert two.returncode == 0, two.stderr[-2000:]
+    with np.load(tmp_path / "one.npz") as a, np.load(tmp_path / "two.npz") as b:
+        np.testing.assert_allclose(a["betas"], betas, atol=1e-5)     # exact maps
+        np.testing.assert_allclose(b["betas"], betas, atol=1e-5)
+        np.testing.assert_allclose(b["pose"], a["pose"], atol=1e-4)
+        assert np.all(b["converged"]) and np.all(b["residual"] < 1e-6)
+    assert "crash" not in two.stdout + two.stderr

@@ -46,6 +46,74 @@ def test_jacobian_matches_finite_differences(small_model, rng):
                                    err_msg=f"parameter {q}")
 
 
+def _placed_reference_jacobian(body, params, per_axis, blend_terms=True):
+    """dX/dparams (V, 3, P) of X = s * V + t from body_jacobian (the one checked against
+    finite differences), the independent reference of the fast terms."""
+    nj, nb = body.nj, body.nb
+    ns = 3 if per_axis else 1
+    verts, jac = fit.body_jacobian(body, params[:3 * nj], params[3 * nj:3 * nj + nb],
+                                   blend_terms=blend_terms)
+    scale = np.broadcast_to(params[3 * nj + nb:3 * nj + nb + ns], (3,))
+    full = np.zeros((len(verts), 3, len(params)))
+    full[:, :, :3 * nj + nb] = jac * scale[None, :, None]
+    k = 3 * nj + nb
+    if per_axis:
+        for c in range(3):
+            full[:, c, k + c] = verts[:, c]
+    else:
+        full[:, :, k] = verts
+    full[:, :, k + ns:] = np.eye(3)[None]
+    return verts * scale + params[-3:], full
+
+
+@pytest.mark.parametrize("per_axis", [False, True])
+def test_fast_gradient_and_lumped_matrix_equal_the_jacobian_products(small_model, rng, per_axis):
+    """The solver never forms the Jacobian: its gradient (moments over the skinning weights)
+    and its Gauss-Newton matrix (joint arms) must equal J^T q and J^T W J made from it."""
+    body = fit._Body(small_model)
+    ns = 3 if per_axis else 1
+    params = np.concatenate([rng.normal(size=72) * 0.4, rng.normal(size=10),
+                             rng.uniform(0.5, 2.0, ns), rng.normal(size=3)])
+    placed, jac = _placed_reference_jacobian(body, params, per_axis)
+    pose = fit._Pose(body, params, per_axis)
+    np.testing.assert_allclose(pose.placed, placed, atol=1e-12)
+    q = rng.normal(size=placed.shape)
+    ref = np.einsum("vcp,vc->p", jac, q)
+    np.testing.assert_allclose(fit.pose_gradient(pose, q), ref, atol=1e-10 * np.abs(ref).max())
+    weights = rng.uniform(0.0, 2.0, len(placed))
+    flat = jac.reshape(-1, jac.shape[2])
+    ref_h = flat.T @ (flat * np.repeat(weights, 3)[:, None])
+    h = fit.lumped_hessian(pose, weights)
+    np.testing.assert_allclose(h, ref_h, atol=1e-6 * np.abs(ref_h).max())   # float32 inside
+    _, rigid = _placed_reference_jacobian(body, params, per_axis, blend_terms=False)
+    flat = rigid.reshape(-1, rigid.shape[2])
+    ref_r = flat.T @ (flat * np.repeat(weights, 3)[:, None])
+    np.testing.assert_allclose(fit.lumped_hessian(pose, weights, blend_terms=False), ref_r,
+                               atol=1e-6 * np.abs(ref_r).max())
+
+
+def test_canonical_angles_keep_the_rotations(rng):
+    from densebody_addon.core.lbs import rodrigues
+    params = rng.normal(size=82)
+    params[:3] *= 9.0 / np.linalg.norm(params[:3])            # past a full turn
+    params[3:6] *= (np.pi + 0.1) / np.linalg.norm(params[3:6])
+    out = fit._canonical(params, 24)
+    assert np.all(np.linalg.norm(out[:72].reshape(24, 3), axis=1) <= np.pi + 1e-12)
+    np.testing.assert_allclose(rodrigues(out[:72].reshape(24, 3)),
+                               rodrigues(params[:72].reshape(24, 3)), atol=1e-12)
+    np.testing.assert_array_equal(out[6:], params[6:])
+
+
+def test_coarse_stage_sees_every_joint(full_body):
+    body = fit._Body(full_body.model())
+    ids = fit._spread_vertices(body, np.arange(len(body.template)), 1500)
+    owner = np.argmax(body.weights, axis=1)
+    counts = np.bincount(owner[ids], minlength=24)
+    parts = np.bincount(owner, minlength=24)
+    assert np.all(counts >= np.minimum(parts, 24)), counts
+    assert 1400 <= len(ids) <= 2100 and len(np.unique(ids)) == len(ids)
+
+
 def test_rodrigues_derivative_at_zero_and_pi(rng):
     for r in (np.zeros(3), np.array([np.pi - 1e-9, 0, 0]), rng.normal(size=3)):
         d = fit.rodrigues_derivative(r)
@@ -126,3 +194,29 @@ def test_bad_input(full_case, small_model):
         fit.fit_maps(small_model, t, np.zeros((1, 256, 256, 3)))
     with pytest.raises(ValueError, match="NaN"):
         fit.fit_maps(model, t, np.full((1, 256, 256, 3), np.nan))
+
+
+def test_workers_share_the_maps(full_case):
+    """Forked workers give the fits one process gives: one BLAS thread each, so sums differ in
+    the last bits and a fit may stop a step apart, far inside the noise (0.5 px here)."""
+    model, t, pose, betas, verts, maps = full_case
+    noisy = maps[:3] + 0.5 * np.random.default_rng(8).normal(size=maps[:3].shape)
+    one = fit.fit_maps(model, t, noisy, 256)
+    two = fit.fit_maps(model, t, noisy, 256, workers=2)
+    np.testing.assert_allclose(two.vertices, one.vertices, atol=1e-3)
+    np.testing.assert_allclose(two.pose, one.pose, atol=1e-4)
+    np.testing.assert_array_equal(two.converged, one.converged)
+
+
+def test_blas_threads_can_be_set_in_a_worker():
+    import subprocess
+    import sys
+    code = ("from densebody_addon.core import blas\n"
+            "import numpy\n"
+            "n = blas.set_threads(1)\n"
+            "print(n, blas.get_threads())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    if out[0] == "0":
+        pytest.skip("NumPy's BLAS here is not OpenBLAS/MKL")
+    assert out[1] == "1", out
