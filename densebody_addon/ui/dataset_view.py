@@ -67,12 +67,73 @@ def show_row(context, settings):
         info["joint_error_mm"] = None
     else:
         # gt3d onto the body: rotation and translation of DenseBody's alignment, inverted
-        rot, _, _, centre, _ = align.align_to_image(lsp[None], rows["gt3d"], rows["gt2d"])
+        rot, scale, trans, centre, _ = align.align_to_image(lsp[None], rows["gt3d"],
+                                                             rows["gt2d"])
         g = rows["gt3d"][0]
         placed = (g - g.mean(0)) @ rot[0].T + centre[0]
         info["joint_error_mm"] = float(np.linalg.norm(placed - lsp, axis=1).mean() * 1000)
         _place_empties(context, placed)
+        size = (int(rows["width"][0]), int(rows["height"][0]))
+        info["image"] = _frame_camera(context, obj, settings, rows["imagename"][0], size,
+                                      (rot[0], scale[0], trans[0], centre[0]))
     settings.annot_info = json.dumps(info)
+
+
+def frame_camera_matrix(alignment, size, distance=10.0):
+    """(4, 4) model-frame pose of the orthographic camera that sees the body as the frame's
+    image does, and its ortho scale: DenseBody's alignment ``(x - c) R s + t`` puts the body in
+    image pixels (x right, y up from the bottom, z towards the viewer), so the camera's right,
+    up and back axes are R's columns, its centre the image's centre, ``max(w, h) / s`` wide."""
+    rot, scale, trans, centre = alignment
+    w, h = size
+    target = np.array([w / 2.0, h / 2.0, 0.0])
+    middle = (target - trans) @ rot.T / scale + centre          # model frame
+    pose = np.eye(4)
+    pose[:3, :3] = rot                       # columns: image x, y, z axes in the model frame
+    pose[:3, 3] = middle + rot[:, 2] * distance
+    return pose, max(w, h) / scale
+
+
+CAMERA = "DenseBody frame camera"
+
+
+def _frame_camera(context, obj, settings, imagename, size, alignment):
+    """Place (or move) the frame camera; show the frame's image behind the body when the
+    images folder has it. Returns what was shown, for the panel."""
+    from mathutils import Matrix
+    from ..blender import scene
+    pose, ortho = frame_camera_matrix(alignment, size)
+    cam = bpy.data.objects.get(CAMERA)
+    if cam is None or cam.type != "CAMERA":
+        cam = bpy.data.objects.new(CAMERA, bpy.data.cameras.new(CAMERA))
+        coll = bpy.data.collections.get(GT_COLLECTION) or context.scene.collection
+        coll.objects.link(cam)
+    cam.data.type = "ORTHO"
+    cam.data.ortho_scale = float(ortho)
+    cam.data.clip_end = 100.0
+    to_world = np.eye(4)
+    to_world[:3, :3] = scene.to_blender(np.eye(3)).T            # model -> Blender axes
+    context.view_layer.update()             # the body's matrix_world after a move
+    cam.matrix_world = obj.matrix_world @ Matrix((to_world @ pose).tolist())
+    render = context.scene.render
+    render.resolution_x, render.resolution_y = size
+    render.resolution_percentage = 100
+    context.scene.camera = cam
+    cam.data.show_background_images = True
+    shown = {"size": list(size), "file": None}
+    path = os.path.join(bpy.path.abspath(settings.images_dir), imagename) \
+        if settings.images_dir else None
+    if path and os.path.isfile(path):
+        image = bpy.data.images.load(path, check_existing=True)
+        bgs = cam.data.background_images
+        bg = bgs[0] if len(bgs) else bgs.new()
+        bg.image = image
+        bg.frame_method = "STRETCH"
+        bg.alpha = 1.0
+        shown["file"] = path
+    elif path:
+        shown["missing"] = path
+    return shown
 
 
 def _place_empties(context, points):

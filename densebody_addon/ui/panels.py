@@ -119,8 +119,26 @@ class VIEW3D_PT_densebody_dataset(BodyPanel, bpy.types.Panel):
                 box.label(text=info["error"], icon="ERROR")
 
 
+class VIEW3D_PT_densebody_job(DenseBodyPanel, bpy.types.Panel):
+    bl_label = "Dataset Job"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from .dataset_job import running_job
+        layout = self.layout
+        settings = context.scene.densebody
+        layout.prop(settings, "annot_path")
+        layout.prop(settings, "images_dir")
+        layout.prop(settings, "job_out")
+        if running_job() is not None:
+            layout.label(text="Running (Esc cancels)", icon="SORTTIME")
+        layout.operator("densebody.bake_dataset", icon="RENDER_ANIMATION")
+        if settings.job_status:
+            layout.label(text=settings.job_status)
+
+
 CLASSES = (VIEW3D_PT_densebody_body, VIEW3D_PT_densebody_pose, VIEW3D_PT_densebody_map,
-           VIEW3D_PT_densebody_inspect, VIEW3D_PT_densebody_dataset)
+           VIEW3D_PT_densebody_inspect, VIEW3D_PT_densebody_dataset, VIEW3D_PT_densebody_job)
 
 
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -73,6 +73,13 @@ class DenseBodySceneSettings(bpy.types.PropertyGroup):
         description="The scene frame picks the row (row = frame - start frame): scrub and "
                     "play the dataset like an animation")
     annot_info: StringProperty(options={"HIDDEN"})
+    images_dir: StringProperty(
+        name="Images", subtype="DIR_PATH", update=_on_row,
+        description="Folder of the dataset's images (annot.h5's imagename is relative to it): "
+                    "shown behind the body through the frame's camera; the job crops them")
+    job_out: StringProperty(name="Output folder", subtype="DIR_PATH",
+                            description="Where Bake Dataset writes the maps")
+    job_status: StringProperty(options={"HIDDEN"})
 
 
 class DenseBodyBodySettings(bpy.types.PropertyGroup):

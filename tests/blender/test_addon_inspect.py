@@ -1,5 +1,6 @@
 """The add-on's inspection tools: FBX import, seams and charts, resample error, dataset rows."""
 import json
+import os
 
 import numpy as np
 import pytest
@@ -149,3 +150,87 @@ def test_pose_from_files(addon, job_inputs, small_model, tmp_path):
     np.save(tmp_path / "bad.npy", np.zeros(70))
     with pytest.raises(RuntimeError, match="expected 72 values"):
         bpy.ops.densebody.load_pose(filepath=str(tmp_path / "bad.npy"))
+
+
+def test_frame_camera_sees_the_body_as_the_image_does(addon, job_inputs, small_model,
+                                                      tmp_path):
+    """Blender's own projection through the frame camera puts the body's LSP joints where
+    DenseBody's alignment puts them in the image (pixels), and the image is behind them."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from mathutils import Vector
+    from densebody_addon.blender import scene as scene_mod
+    from tests.png_reader import write_png
+    from densebody_addon.core import align
+    from densebody_addon.ui import dataset_view
+    from densebody_addon.core import annot
+    from densebody_addon.core.lbs import rodrigues
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    obj.location = (0.3, -0.2, 0.1)                 # a moved body: the camera follows it
+    data = dict(job_inputs["data"])
+    # gt3d turned 70 degrees about a slanted axis: the alignment's rotation is far from I
+    turn = rodrigues(np.array([0.3, 0.8, -0.5]) / np.linalg.norm([0.3, 0.8, -0.5]) * 1.22)
+    data["gt3d"] = (np.asarray(data["gt3d"]).reshape(-1, 14, 3) @ turn.T).reshape(
+        np.shape(data["gt3d"]))
+    annot.write_annot(tmp_path / "turned.h5", data)
+    row = 40
+    w, h = int(np.ravel(data["width"])[0]), int(np.ravel(data["height"])[0])
+    name = data["imagename"][row]
+    (tmp_path / os.path.dirname(name)).mkdir(parents=True, exist_ok=True)
+    write_png(tmp_path / name, np.full((h, w, 3), 64, np.uint8))    # Blender reads by content
+    settings = bpy.context.scene.densebody
+    settings.images_dir = str(tmp_path)
+    settings.annot_path = str(tmp_path / "turned.h5")
+    settings.annot_row = row
+    info = json.loads(settings.annot_info)
+    assert info["image"]["file"] == str(tmp_path / name)
+    cam = bpy.data.objects[dataset_view.CAMERA]
+    assert bpy.context.scene.camera == cam and cam.data.type == "ORTHO"
+    bg = cam.data.background_images[0]
+    assert bg.image.size[:] == (w, h) and cam.data.show_background_images
+    rows = dataset_view.open_annot(settings.annot_path).rows(row, row + 1)
+    verts = small_model.forward(data["pose"][row], data["shape"][row],
+                                dtype=np.float64).vertices
+    lsp = small_model.regress(verts[0], "lsp")
+    rot, scale, trans, centre, _ = align.align_to_image(lsp[None], rows["gt3d"], rows["gt2d"])
+    assert np.degrees(np.arccos((np.trace(rot[0]) - 1) / 2)) > 30
+    aligned = align.apply_alignment(lsp[None], rot, scale, trans, centre, np.float64)[0]
+    world = scene_mod.to_blender(lsp) + np.array(obj.location)
+    scn = bpy.context.scene
+    seen = np.array([world_to_camera_view(scn, cam, Vector(p))[:2] for p in world])
+    np.testing.assert_allclose(seen * [w, h], aligned[:, :2], atol=1e-3)   # pixels, y up
+
+    # the unturned file: that is where the image has them (gt2d, y up here), to the residual
+    settings.annot_path = str(job_inputs["annot"])
+    rows = dataset_view.open_annot(settings.annot_path).rows(row, row + 1)
+    rot, scale, trans, centre, _ = align.align_to_image(lsp[None], rows["gt3d"], rows["gt2d"])
+    aligned = align.apply_alignment(lsp[None], rot, scale, trans, centre, np.float64)[0]
+    seen = np.array([world_to_camera_view(scn, cam, Vector(p))[:2] for p in world])
+    np.testing.assert_allclose(seen * [w, h], aligned[:, :2], atol=1e-3)
+    assert np.linalg.norm(aligned[:, :2] - rows["gt2d"][0], axis=1).mean() < 10.0
+
+
+def test_bake_dataset_operator_writes_what_the_command_writes(addon, job_inputs, tmp_path):
+    """Bake Dataset (no window here, so it runs to the end) gives the files the command line
+    gives; a second run resumes (nothing to do) and says so; bad input is the job's message."""
+    from tests.dataset_helpers import NAN_ROWS, job_args, run_job, tree_digest
+    settings = bpy.context.scene.densebody
+    settings.annot_path = str(job_inputs["annot"])
+    settings.model_path = str(job_inputs["model"])
+    settings.template_path = str(job_inputs["template"])
+    out = tmp_path / "addon"
+    assert bpy.ops.densebody.bake_dataset(out_dir=str(out), size=64, format="npy",
+                                          workers=1) == {"FINISHED"}
+    assert settings.job_status == f"done: {300 - len(NAN_ROWS)} frames, {len(NAN_ROWS)} rows " \
+                                  "skipped"
+    cli = tmp_path / "cli"
+    assert run_job(*job_args(job_inputs, cli)).returncode == 0
+    mine, theirs = tree_digest(out), tree_digest(cli)
+    del mine["job.json"], theirs["job.json"]             # absolute paths of OUT
+    assert mine == theirs and len(mine) > 300
+    assert bpy.ops.densebody.bake_dataset(out_dir=str(out), size=64, format="npy",
+                                          workers=1) == {"FINISHED"}
+    settings.annot_path = str(tmp_path / "missing.h5")
+    with pytest.raises(RuntimeError, match="missing.h5: no such file"):
+        bpy.ops.densebody.bake_dataset(out_dir=str(tmp_path / "bad"), size=64, format="npy")
+    assert settings.job_status.startswith("failed:") and "missing.h5" in settings.job_status
+    assert not (tmp_path / "bad").exists()

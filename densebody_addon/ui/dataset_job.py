@@ -1,0 +1,165 @@
+"""Bake Dataset: the dataset job run from the sidebar, in a child process (the UI stays
+responsive), with Blender's progress display and a status line; Esc cancels, and running it
+again resumes (the job's OUT folder records what is done)."""
+from __future__ import annotations
+
+import os
+
+import bpy
+from bpy.props import EnumProperty, IntProperty, StringProperty
+
+from ..core import job_process
+
+# the job that runs now (one at a time), and what the last one said
+_RUNNING = {}
+
+
+def running_job():
+    return _RUNNING.get("job")
+
+
+def _blender_binary():
+    """The running Blender's executable; None under the bpy module (its Python runs the job)."""
+    path = bpy.app.binary_path
+    if not path or not os.path.isfile(path):
+        return None
+    name = os.path.basename(path).lower()
+    return None if name.startswith("python") else path
+
+
+def job_arguments(settings, options) -> list:
+    """The job's command-line arguments from the scene's files and the operator's options."""
+    args = ["--annot", bpy.path.abspath(settings.annot_path),
+            "--smpl", bpy.path.abspath(settings.model_path),
+            "--template", bpy.path.abspath(settings.template_path),
+            "--out", bpy.path.abspath(options.out_dir),
+            "--size", options.size or settings.map_size, "--format", options.format,
+            "--encoding", options.encoding, "--align", options.align,
+            "--workers", options.workers]
+    if options.limit:
+        args += ["--limit", options.limit]
+    if settings.images_dir:
+        args += ["--images", bpy.path.abspath(settings.images_dir)]
+    return args
+
+
+class DENSEBODY_OT_bake_dataset(bpy.types.Operator):
+    """Run the dataset job on the scene's annot.h5, model and UV template: one UV position
+    map per row plus annot_convert.npy in the output folder. Esc cancels; running it again
+    goes on where it stopped"""
+    bl_idname = "densebody.bake_dataset"
+    bl_label = "Bake Dataset"
+
+    out_dir: StringProperty(name="Output folder", subtype="DIR_PATH")
+    size: IntProperty(name="Size", default=0, min=0, max=4096,
+                      description="Map size (0: the scene's map size)")
+    format: EnumProperty(name="Format", default="png8", items=[
+        ("png8", "PNG 8-bit", ""), ("png16", "PNG 16-bit", ""), ("exr", "OpenEXR", ""),
+        ("npy", "NumPy .npy", "")])
+    encoding: EnumProperty(name="Encoding", default="bbox", items=[
+        ("bbox", "Box", "Per-map box to [0, 1] (decode parameters in annot_convert.npy)"),
+        ("fixed", "Fixed", "One range for every map"), ("float", "Float", "Metric values")])
+    align: EnumProperty(name="Align", default="image", items=[
+        ("image", "Image", "DenseBody's alignment to the image (pixels)"),
+        ("none", "None", "The model frame (metres)")])
+    workers: IntProperty(name="Workers", default=max(1, (os.cpu_count() or 2)),
+                         min=1, max=64, description="Processes (one a core)")
+    limit: IntProperty(name="Limit", default=0, min=0,
+                       description="Only the first N rows (0: all)")
+
+    @classmethod
+    def poll(cls, context):
+        s = context.scene.densebody
+        return (running_job() is None and bool(s.annot_path) and bool(s.model_path)
+                and bool(s.template_path))
+
+    def invoke(self, context, event):
+        settings = context.scene.densebody
+        if not self.out_dir:
+            self.out_dir = settings.job_out or os.path.join(
+                os.path.dirname(bpy.path.abspath(settings.annot_path)), "densebody_maps")
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        settings = context.scene.densebody
+        if not self.out_dir:
+            self.report({"ERROR"}, "Choose an output folder")
+            return {"CANCELLED"}
+        settings.job_out = self.out_dir
+        try:
+            command = job_process.job_command(job_arguments(settings, self),
+                                              blender_binary=_blender_binary())
+            job = job_process.JobProcess(command)
+        except OSError as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        _RUNNING["job"] = job
+        settings.job_status = "starting..."
+        wm = context.window_manager
+        if bpy.app.background or context.window is None:   # no event loop: run to the end
+            code = job.proc.wait()
+            return self._finish(context, job, code)
+        wm.progress_begin(0, 1000)
+        self._timer = wm.event_timer_add(0.25, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = running_job()
+        if event.type == "ESC":
+            job.cancel()
+            return self._finish(context, job, None)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        code = job.poll()
+        status = job.progress.status()
+        context.scene.densebody.job_status = status
+        context.window_manager.progress_update(int(1000 * job.progress.fraction))
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"DenseBody: {status}  (Esc: cancel)")
+        for area in context.screen.areas if context.screen else ():
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+        if code is None:
+            return {"PASS_THROUGH"}
+        return self._finish(context, job, code)
+
+    def _finish(self, context, job, code):
+        job.poll()
+        _RUNNING.pop("job", None)
+        wm = context.window_manager
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+            wm.progress_end()
+            if context.workspace is not None:
+                context.workspace.status_text_set(None)
+        settings = context.scene.densebody
+        if code is None:
+            settings.job_status = (f"cancelled at {job.progress.done}/{job.progress.total} "
+                                   "rows: Bake Dataset again goes on")
+            self.report({"WARNING"}, settings.job_status)
+            return {"CANCELLED"}
+        if code != 0:
+            settings.job_status = f"failed: {job.error()}"
+            self.report({"ERROR"}, settings.job_status)
+            return {"CANCELLED"}
+        settings.job_status = job.progress.status()
+        self.report({"INFO"}, f"{settings.job_status} in {self.out_dir}")
+        return {"FINISHED"}
+
+
+CLASSES = (DENSEBODY_OT_bake_dataset,)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    job = _RUNNING.pop("job", None)
+    if job is not None:
+        job.cancel()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
