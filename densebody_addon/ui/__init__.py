@@ -2,8 +2,8 @@
 
 
 def _modules():
-    from . import dataset_job, dataset_view, operators, panels, properties
-    return [properties, operators, dataset_view, dataset_job, panels]
+    from . import dataset_job, dataset_view, operators, panels, properties, sequence
+    return [properties, operators, dataset_view, dataset_job, sequence, panels]
 
 
 def register():

@@ -117,6 +117,19 @@ class VIEW3D_PT_densebody_dataset(BodyPanel, bpy.types.Panel):
                 box.label(text=f"LSP joints vs gt3d: {info['joint_error_mm']:.1f} mm")
             if "error" in info:
                 box.label(text=info["error"], icon="ERROR")
+            image = info.get("image")
+            if image:
+                if image.get("file"):
+                    box.label(text=f"image {image['size'][0]}x{image['size'][1]} behind the "
+                                   "frame camera", icon="IMAGE_DATA")
+                elif image.get("missing"):
+                    box.label(text=f"no image {image['missing']}", icon="ERROR")
+                box.operator("view3d.view_camera", text="View Through Frame Camera",
+                             icon="CAMERA_DATA")
+        layout.prop(settings, "images_dir")
+        row = layout.row(align=True)
+        row.operator("densebody.bake_rows", icon="SHAPEKEY_DATA")
+        row.operator("densebody.export_sequence", icon="EXPORT")
 
 
 class VIEW3D_PT_densebody_job(DenseBodyPanel, bpy.types.Panel):

@@ -234,3 +234,48 @@ def test_bake_dataset_operator_writes_what_the_command_writes(addon, job_inputs,
         bpy.ops.densebody.bake_dataset(out_dir=str(tmp_path / "bad"), size=64, format="npy")
     assert settings.job_status.startswith("failed:") and "missing.h5" in settings.job_status
     assert not (tmp_path / "bad").exists()
+
+
+def test_rows_baked_to_keys_play_and_export(addon, job_inputs, small_model, tmp_path):
+    """Baked rows: at each row's frame Blender's own evaluation of the body is the LBS of the
+    row; the Alembic file Blender writes, imported again, gives the same meshes; the FBX keeps
+    one shape key a row. A NaN row is left out (the row before stays)."""
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    data = job_inputs["data"]
+    settings = bpy.context.scene.densebody
+    settings.annot_path = str(job_inputs["annot"])
+    scene = bpy.context.scene
+    assert bpy.ops.densebody.bake_rows(first=3, count=5) == {"FINISHED"}   # rows 3..7, 5 NaN
+    names = [k.name for k in obj.data.shape_keys.key_blocks]
+    assert names == ["Basis", "row 3", "row 4", "row 6", "row 7"]
+
+    def evaluated(o, frame):
+        scene.frame_set(frame)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+        mesh = o.evaluated_get(depsgraph).to_mesh()
+        co = np.empty(len(mesh.vertices) * 3, np.float32)
+        mesh.vertices.foreach_get("co", co)
+        o.evaluated_get(depsgraph).to_mesh_clear()
+        from densebody_addon.blender import scene as scene_mod
+        return co.reshape(-1, 3) @ scene_mod.to_blender(np.eye(3)).T  # back to the model frame
+
+    for row, shown in ((3, 3), (4, 4), (5, 4), (6, 6), (7, 7)):
+        want = small_model.forward(data["pose"][shown], data["shape"][shown],
+                                   dtype=np.float64).vertices[0]
+        np.testing.assert_allclose(evaluated(obj, scene.frame_start + row), want, atol=1e-5)
+    abc = tmp_path / "rows.abc"
+    assert bpy.ops.densebody.export_sequence(filepath=str(abc), format="ABC") == {"FINISHED"}
+    fbx = tmp_path / "rows.fbx"
+    assert bpy.ops.densebody.export_sequence(filepath=str(fbx), format="FBX") == {"FINISHED"}
+    before, start = set(bpy.data.objects), scene.frame_start
+    bpy.ops.wm.alembic_import(filepath=str(abc), set_frame_range=False)
+    (imported,) = [o for o in set(bpy.data.objects) - before if o.type == "MESH"]
+    obj.hide_viewport = True
+    for row in (3, 6, 7):
+        want = small_model.forward(data["pose"][row], data["shape"][row],
+                                   dtype=np.float64).vertices[0]
+        np.testing.assert_allclose(evaluated(imported, start + row), want, atol=1e-4)
+    before = set(bpy.data.objects)
+    bpy.ops.import_scene.fbx(filepath=str(fbx))
+    (again,) = [o for o in set(bpy.data.objects) - before if o.type == "MESH"]
+    assert [k.name for k in again.data.shape_keys.key_blocks][1:] == names[1:]
