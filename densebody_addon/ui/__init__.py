@@ -2,8 +2,9 @@
 
 
 def _modules():
-    from . import dataset_job, dataset_view, operators, panels, properties, sequence
-    return [properties, operators, dataset_view, dataset_job, sequence, panels]
+    from . import (dataset_job, dataset_view, operators, panels, preferences, properties,
+                   sequence)
+    return [preferences, properties, operators, dataset_view, dataset_job, sequence, panels]
 
 
 def register():

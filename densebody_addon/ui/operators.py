@@ -44,9 +44,12 @@ class DENSEBODY_OT_add_body(bpy.types.Operator):
         return context.mode == "OBJECT"
 
     def execute(self, context):
+        from .preferences import model_path, template_path
         settings = context.scene.densebody
+        settings.model_path, settings.template_path = model_path(context), template_path(context)
         if not settings.model_path:
-            self.report({"ERROR"}, "Choose an SMPL model file first")
+            self.report({"ERROR"}, "Choose an SMPL model file first (or a default one in the "
+                                   "add-on's preferences)")
             return {"CANCELLED"}
         try:
             model = body.load_model(settings.model_path)
@@ -203,15 +206,22 @@ class DENSEBODY_OT_import_smpl_fbx(bpy.types.Operator):
         import json
         import os
         from ..blender import bake, template as template_mod
+        from .preferences import model_path, preferences
         settings = context.scene.densebody
         path = bpy.path.abspath(self.filepath)
+        settings.model_path = model_path(context)
         model = bpy.path.abspath(settings.model_path) if settings.model_path else None
+        prefs = preferences(context)
+        folder = bpy.path.abspath(prefs.template_dir) if prefs and prefs.template_dir else None
         before = set(bpy.data.objects)
         try:
             tpl, report = template_mod.template_from_file(path, model,
                                                           uv_layer=self.uv_layer or None)
             tpl.add_lookup(bake.bake_lookup(tpl, self.size, margin=4))
             out = os.path.splitext(path)[0] + "_uv_template.npz"
+            if folder:
+                os.makedirs(folder, exist_ok=True)
+                out = os.path.join(folder, os.path.basename(out))
             tpl.save(out)
         except USER_ERRORS as err:
             for obj in set(bpy.data.objects) - before:   # nothing half-imported stays
@@ -238,8 +248,12 @@ class DENSEBODY_OT_import_smpl_fbx(bpy.types.Operator):
                     "uvs_outside_unit_square"):
             if rep[key]:
                 warnings.append(f"{rep[key]} {key.replace('_', ' ')}")
-        settings.import_report = json.dumps({"lines": lines, "warnings": warnings})
+        settings.import_report = json.dumps({"lines": lines, "warnings": warnings,
+                                             "uv_layers": mesh["uv_layers"], "path": path,
+                                             "objects": sorted(o.name for o in set(
+                                                 bpy.data.objects) - before)})
         settings.template_path = out
+        settings.map_size = self.size            # the size its lookup was baked at
         for w in warnings:
             self.report({"WARNING"}, w)
         self.report({"INFO"}, lines[0])

@@ -4,6 +4,8 @@ import subprocess
 import sys
 import zipfile
 
+import numpy as np
+
 import bpy
 
 from .conftest import ROOT
@@ -65,3 +67,76 @@ def test_built_extension_installs_and_registers(tmp_path):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "bl_ext.user_default.densebody_addon" in proc.stdout
+
+
+SET_PREFERENCES = INSTALL + """
+prefs = bpy.context.preferences.addons["bl_ext.user_default.densebody_addon"].preferences
+prefs.model_path, prefs.template_dir = sys.argv[2], sys.argv[3]
+bpy.context.preferences.use_preferences_save = True
+bpy.ops.wm.save_userpref()
+print("SAVED")
+"""
+
+USE = """
+import json, sys, bpy, numpy as np
+fbx, annot, out = sys.argv[1:4]
+bpy.ops.wm.read_userpref()            # what Blender does when it starts (the module does not)
+import addon_utils
+assert "bl_ext.user_default.densebody_addon" in {m.__name__ for m in addon_utils.modules()
+    if addon_utils.check(m.__name__)[1]}, "not enabled after the restart"
+prefs = bpy.context.preferences.addons["bl_ext.user_default.densebody_addon"].preferences
+print("PREFS", prefs.model_path, prefs.template_dir)
+s = bpy.context.scene.densebody
+assert bpy.ops.densebody.import_smpl_fbx(filepath=fbx, size=64) == {"FINISHED"}
+print("TEMPLATE", s.template_path)
+for o in list(bpy.data.objects):
+    bpy.data.objects.remove(o)
+assert bpy.ops.densebody.add_body() == {"FINISHED"}
+obj = bpy.context.active_object
+s.annot_path, s.annot_row = annot, 9
+co = np.empty(len(obj.data.vertices) * 3, np.float32)
+obj.data.vertices.foreach_get("co", co)
+np.save(out + "/row9.npy", co.reshape(-1, 3))
+assert bpy.ops.densebody.show_seams(what="seams") == {"FINISHED"}
+assert bpy.ops.densebody.resample_check(method="lsq") == {"FINISHED"}
+print("CHECK", json.loads(obj.densebody.check_report)["mean_mm"])
+assert bpy.ops.densebody.bake_dataset(out_dir=out + "/job", size=64, format="npy",
+                                      workers=1, limit=40) == {"FINISHED"}
+print("JOB", s.job_status)
+assert bpy.ops.densebody.bake_rows(first=0, count=4) == {"FINISHED"}
+assert bpy.ops.densebody.export_sequence(filepath=out + "/rows.abc") == {"FINISHED"}
+print("DONE")
+"""
+
+
+def test_extension_preferences_survive_a_restart_and_its_operators_run(tmp_path, small_fbx,
+                                                                       job_inputs,
+                                                                       small_model):
+    """Installed from the zip: preferences saved in one session are there in the next, where
+    the operators run end to end from them (import, add body, a dataset row, seams, resample
+    check, the dataset job, rows to keys and an Alembic export)."""
+    fbx, model = small_fbx
+    build = subprocess.run([sys.executable, _ext_tool(), "build", "--source-dir", ROOT,
+                            "--output-dir", str(tmp_path)], capture_output=True, text=True)
+    assert build.returncode == 0, build.stdout + build.stderr
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    folder = tmp_path / "templates"
+
+    def run(script, *args):
+        proc = subprocess.run([sys.executable, "-c", script, *map(str, args)], env=env,
+                              capture_output=True, text=True, timeout=600, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        return proc.stdout
+
+    assert "SAVED" in run(SET_PREFERENCES, tmp_path, model, folder)
+    out = run(USE, fbx, job_inputs["annot"], tmp_path)
+    assert f"PREFS {model} {folder}" in out
+    assert f"TEMPLATE {folder / (fbx.stem + '_uv_template.npz')}" in out
+    assert (folder / (fbx.stem + "_uv_template.npz")).is_file()
+    data = job_inputs["data"]
+    want = small_model.forward(data["pose"][9], data["shape"][9], dtype=np.float64).vertices[0]
+    from densebody_addon.blender import scene
+    np.testing.assert_allclose(np.load(tmp_path / "row9.npy") @ scene.to_blender(np.eye(3)).T,
+                               want, atol=1e-5)
+    assert "JOB done: 39 frames, 1 rows skipped" in out          # row 5 holds NaN
+    assert (tmp_path / "rows.abc").stat().st_size > 0 and "DONE" in out
