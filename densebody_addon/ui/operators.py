@@ -260,6 +260,33 @@ class DENSEBODY_OT_import_smpl_fbx(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class DENSEBODY_OT_use_uv_layer(bpy.types.Operator):
+    """Make the template again from another UV layer of the last imported file (the file is
+    imported again; the objects of the first import go)"""
+    bl_idname = "densebody.use_uv_layer"
+    bl_label = "Use This UV Layer"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        import json
+        report = context.scene.densebody.import_report
+        return context.mode == "OBJECT" and bool(report) and \
+            len(json.loads(report).get("uv_layers", [])) > 1
+
+    def execute(self, context):
+        import json
+        settings = context.scene.densebody
+        report = json.loads(settings.import_report)
+        layer = settings.uv_layer_choice
+        for name in report.get("objects", []):
+            obj = bpy.data.objects.get(name)
+            if obj is not None:
+                bpy.data.objects.remove(obj)
+        return bpy.ops.densebody.import_smpl_fbx(filepath=report["path"], uv_layer=layer,
+                                                 size=settings.map_size)
+
+
 class TemplateBodyOperator(BodyOperator):
     @classmethod
     def poll(cls, context):
@@ -391,7 +418,8 @@ def _import_menu(self, context):
 
 CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
            DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map, DENSEBODY_OT_import_smpl_fbx,
-           DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check, DENSEBODY_OT_load_pose)
+           DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check, DENSEBODY_OT_load_pose,
+           DENSEBODY_OT_use_uv_layer)
 
 _register, _unregister = bpy.utils.register_classes_factory(CLASSES)
 

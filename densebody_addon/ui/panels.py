@@ -40,6 +40,10 @@ class VIEW3D_PT_densebody_body(DenseBodyPanel, bpy.types.Panel):
                 box.label(text=line)
             for line in report["warnings"]:
                 box.label(text=line, icon="ERROR")
+            if len(report.get("uv_layers", [])) > 1:
+                row = box.row(align=True)
+                row.prop(settings, "uv_layer_choice", text="")
+                row.operator("densebody.use_uv_layer", text="Use", icon="UV")
 
 
 class VIEW3D_PT_densebody_pose(BodyPanel, bpy.types.Panel):

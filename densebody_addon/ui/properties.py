@@ -41,6 +41,18 @@ def _set_joint_rotation(settings, value):
     settings.pose = pose          # one assignment: one re-evaluation
 
 
+_UV_ITEMS = []      # Blender keeps no reference to dynamic enum items: this list does
+
+
+def _uv_layer_items(settings, _context):
+    import json
+    names = json.loads(settings.import_report).get("uv_layers", []) \
+        if settings.import_report else []
+    _UV_ITEMS[:] = [(n, n, f"UV layer '{n}' of the imported mesh") for n in names] or [
+        ("", "(none)", "")]
+    return _UV_ITEMS
+
+
 def _on_row(settings, context):
     from . import dataset_view
     dataset_view.show_row(context, settings)
@@ -63,6 +75,8 @@ class DenseBodySceneSettings(bpy.types.PropertyGroup):
                           description="Side of the UV position map, in pixels (a size the "
                                       "template has a lookup for)")
     import_report: StringProperty(options={"HIDDEN"})
+    uv_layer_choice: EnumProperty(name="UV layer", items=_uv_layer_items,
+                                  description="The imported mesh's UV layer the template uses")
     annot_path: StringProperty(
         name="annot.h5", subtype="FILE_PATH", update=_on_row,
         description="Human3.6M-style annotation (HMR's annot.h5) whose rows pose the body")

@@ -279,3 +279,40 @@ def test_rows_baked_to_keys_play_and_export(addon, job_inputs, small_model, tmp_
     bpy.ops.import_scene.fbx(filepath=str(fbx))
     (again,) = [o for o in set(bpy.data.objects) - before if o.type == "MESH"]
     assert [k.name for k in again.data.shape_keys.key_blocks][1:] == names[1:]
+
+
+def test_uv_layer_chooser_rebuilds_from_the_chosen_layer(addon, small_fbx, small_body,
+                                                        tmp_path):
+    """A mesh with two UV layers (the second one the first at half size): the report lists
+    both, the template uses the active one, and Use This UV Layer rebuilds it from the other
+    with the first import's objects gone."""
+    from densebody_addon.blender import scene as scene_mod
+    bpy.ops.import_scene.fbx(filepath=str(small_fbx[0]))
+    mesh_obj = bpy.data.objects["m_avg"]
+    first = mesh_obj.data.uv_layers[0]
+    half = mesh_obj.data.uv_layers.new(name="half")
+    uv = np.empty(len(first.data) * 2, np.float32)
+    first.data.foreach_get("uv", uv)
+    half.data.foreach_set("uv", uv * 0.5)
+    mesh_obj.data.uv_layers.active = first
+    two = tmp_path / "basicModel_m_lbs_10_207_0_v1.0.2.fbx"
+    for o in bpy.data.objects:
+        o.select_set(True)
+    bpy.ops.export_scene.fbx(filepath=str(two), use_selection=True, add_leaf_bones=False)
+    scene_mod.reset_scene()
+    settings = bpy.context.scene.densebody
+    settings.model_path = str(small_fbx[1])
+    assert bpy.ops.densebody.import_smpl_fbx(filepath=str(two), size=64) == {"FINISHED"}
+    report = json.loads(settings.import_report)
+    assert len(report["uv_layers"]) == 2 and "half" in report["uv_layers"]
+    tpl = uvmap.UVTemplate.load(settings.template_path)
+    np.testing.assert_allclose(tpl.texcoords, small_body.texcoords, atol=1e-6)
+    imported = set(report["objects"])
+    settings.uv_layer_choice = "half"
+    assert bpy.ops.densebody.use_uv_layer() == {"FINISHED"}
+    again = uvmap.UVTemplate.load(settings.template_path)
+    assert again.meta["uv_layer"] == "half"
+    np.testing.assert_allclose(again.texcoords, small_body.texcoords * 0.5, atol=1e-6)
+    # the first import's objects went: one body mesh, as many objects as one import makes
+    assert len([o for o in bpy.data.objects if o.type == "MESH"]) == 1
+    assert len(bpy.data.objects) == len(imported)
