@@ -359,6 +359,58 @@ class DENSEBODY_OT_resample_check(TemplateBodyOperator, bpy.types.Operator):
                               f"{report['max_mm']:.2f} mm, {report['under_1mm']:.0%} under 1 mm")
 
 
+VIEW_IMAGES = {"MAP": "DenseBody position map", "MASK": "DenseBody mask",
+               "ATLAS": "DenseBody UV atlas"}
+
+
+def image_editor(context):
+    """An Image Editor area of the current screen: an existing one, or the 3D view split in
+    two (the new half becomes one). None where there is no screen (background)."""
+    screen = context.screen
+    if screen is None:
+        return None
+    for area in screen.areas:
+        if area.type == "IMAGE_EDITOR":
+            return area
+    view = next((a for a in screen.areas if a.type == "VIEW_3D"), None)
+    if view is None:
+        return None
+    before = set(screen.areas)
+    region = next(r for r in view.regions if r.type == "WINDOW")
+    if hasattr(context, "temp_override"):
+        with context.temp_override(area=view, region=region):
+            bpy.ops.screen.area_split(direction="VERTICAL", factor=0.5)
+    else:                                                 # Blender 3.x: a context dict
+        bpy.ops.screen.area_split({"area": view, "region": region}, direction="VERTICAL",
+                                  factor=0.5)
+    new = [a for a in screen.areas if a not in before]
+    area = new[0] if new else view
+    area.type = "IMAGE_EDITOR"
+    return area
+
+
+def view_image(context, obj, what):
+    """The image ``what`` (MAP / MASK / ATLAS) of the body as posed, made or refreshed, and its
+    coverage figures: {"image", "covered", "pixels", "determined", "vertices"}."""
+    from ..blender import images
+    from ..core import preview, resample as rs
+    size = context.scene.densebody.map_size
+    template = body.load_template(obj.densebody.template_path)
+    mask = template.mask(size)
+    name = VIEW_IMAGES[what]
+    if what == "MAP":
+        encoded = template.position_map(body.vertices_of(obj), size, encoding="bbox")
+        pixels = encoded.maps[0]
+    elif what == "MASK":
+        pixels = np.repeat(mask[:, :, None].astype(np.float32), 3, axis=2)
+    else:
+        pixels = preview.atlas_image(template, size).astype(np.float32)
+    image = images.image_from_array(name, pixels, image=bpy.data.images.get(name))
+    known = template._least_squares(size, rs.EXACT_LAM).determined
+    return {"image": image.name, "covered": int(mask.sum()), "pixels": int(mask.size),
+            "determined": int(np.sum(known)), "vertices": int(len(known)), "size": size}
+
+
 def read_pose_file(path) -> np.ndarray:
     """A pose (24, 3) axis-angle from .npy / .npz / .pkl: 72 values or 24 x 3, in the file
     itself, under the key 'pose' (or 'poses' / 'body_pose' with 'global_orient'), first row of a
@@ -412,6 +464,57 @@ class DENSEBODY_OT_load_pose(BodyOperator, bpy.types.Operator):
         obj.densebody.pose = read_pose_file(self.filepath).tolist()
 
 
+class DENSEBODY_OT_view_map(TemplateBodyOperator, bpy.types.Operator):
+    """Show the body's position map, the map's mask or the UV atlas in an Image Editor beside
+    the 3D view, with the coverage figures in the panel"""
+    bl_idname = "densebody.view_map"
+    bl_label = "View in Image Editor"
+    bl_options = {"REGISTER"}
+
+    what: EnumProperty(name="Show", default="MAP", items=[
+        ("MAP", "Map", "The position map of the body as posed"),
+        ("MASK", "Mask", "The covered pixels of the map"),
+        ("ATLAS", "Atlas", "The UV layout by chart")])
+
+    def run(self, context, obj):
+        import json
+        figures = view_image(context, obj, self.what)
+        area = image_editor(context)
+        if area is not None:
+            area.spaces.active.image = bpy.data.images[figures["image"]]
+        figures["what"] = self.what
+        obj.densebody.view_report = json.dumps(figures)
+        self.report({"INFO"}, f"{figures['covered'] / figures['pixels']:.1%} of the "
+                              f"{figures['size']}x{figures['size']} map covered; "
+                              f"{figures['determined']} of {figures['vertices']} vertices "
+                              "determined by its pixels")
+
+
+class DENSEBODY_OT_body_material(BodyOperator, bpy.types.Operator):
+    """Show on the body its position map or its own material (the one it had before)"""
+    bl_idname = "densebody.body_material"
+    bl_label = "Body Material"
+
+    show: EnumProperty(name="Show", default="OWN", items=[
+        ("MAP", "Position map", "The position map of the body as posed"),
+        ("OWN", "Own material", "The materials it had before the map")])
+
+    def run(self, context, obj):
+        mats = obj.data.materials
+        if self.show == "MAP":
+            if not obj.densebody.template_path:
+                raise ValueError("this body has no UV template: no map to show")
+            if body.MAP_MATERIAL not in [m.name for m in mats if m]:
+                obj["densebody_own_materials"] = [m.name if m else "" for m in mats]
+            size = context.scene.densebody.map_size
+            body.show_position_map(obj, body.load_template(obj.densebody.template_path), size)
+            return
+        own = list(obj.get("densebody_own_materials", []))
+        mats.clear()
+        for name in own:
+            mats.append(bpy.data.materials.get(name) if name else None)
+
+
 def _import_menu(self, context):
     self.layout.operator(DENSEBODY_OT_import_smpl_fbx.bl_idname, text="SMPL FBX (.fbx)")
 
@@ -419,7 +522,7 @@ def _import_menu(self, context):
 CLASSES = (DENSEBODY_OT_add_body, DENSEBODY_OT_mesh_from_map, DENSEBODY_OT_random_pose,
            DENSEBODY_OT_reset_body, DENSEBODY_OT_show_position_map, DENSEBODY_OT_import_smpl_fbx,
            DENSEBODY_OT_show_seams, DENSEBODY_OT_resample_check, DENSEBODY_OT_load_pose,
-           DENSEBODY_OT_use_uv_layer)
+           DENSEBODY_OT_use_uv_layer, DENSEBODY_OT_view_map, DENSEBODY_OT_body_material)
 
 _register, _unregister = bpy.utils.register_classes_factory(CLASSES)
 

@@ -84,6 +84,18 @@ class VIEW3D_PT_densebody_map(TemplateBodyPanel, bpy.types.Panel):
         layout.prop(context.scene.densebody, "map_size")
         layout.operator("densebody.show_position_map", icon="TEXTURE")
         layout.label(text="Solid view: Color > Texture")
+        row = layout.row(align=True)
+        row.operator("densebody.body_material", text="Map on body").show = "MAP"
+        row.operator("densebody.body_material", text="Own material").show = "OWN"
+        row = layout.row(align=True)
+        for what, label in (("MAP", "Map"), ("MASK", "Mask"), ("ATLAS", "Atlas")):
+            row.operator("densebody.view_map", text=label, icon="IMAGE").what = what
+        if obj.densebody.view_report:
+            r = json.loads(obj.densebody.view_report)
+            box = layout.box()
+            box.label(text=f"{r['what'].lower()} {r['size']}: {r['covered'] / r['pixels']:.1%} "
+                           "of the pixels covered")
+            box.label(text=f"{r['determined']} of {r['vertices']} vertices determined")
 
 
 class VIEW3D_PT_densebody_inspect(TemplateBodyPanel, bpy.types.Panel):

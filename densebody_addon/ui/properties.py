@@ -107,6 +107,7 @@ class DenseBodyBodySettings(bpy.types.PropertyGroup):
                               description="Axis-angle rotation of each joint (radians)")
     joint: EnumProperty(name="Joint", items=[(n, n, "") for n in JOINT_NAMES])
     check_report: StringProperty(options={"HIDDEN"})
+    view_report: StringProperty(options={"HIDDEN"})
     joint_rotation: FloatVectorProperty(
         name="Rotation", size=3, subtype="XYZ", get=_get_joint_rotation,
         set=_set_joint_rotation, soft_min=-3.1416, soft_max=3.1416,

@@ -316,3 +316,36 @@ def test_uv_layer_chooser_rebuilds_from_the_chosen_layer(addon, small_fbx, small
     # the first import's objects went: one body mesh, as many objects as one import makes
     assert len([o for o in bpy.data.objects if o.type == "MESH"]) == 1
     assert len(bpy.data.objects) == len(imported)
+
+
+def test_map_mask_and_atlas_in_the_image_editor_and_the_material_toggle(addon, job_inputs):
+    from densebody_addon.ui import operators
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    bpy.ops.densebody.random_pose(seed=4)
+    t = uvmap.UVTemplate.load(job_inputs["template"])
+    settings = bpy.context.scene.densebody
+    settings.map_size = 64
+
+    def pixels(name):
+        img = bpy.data.images[name]
+        w, h = img.size
+        buf = np.empty(w * h * 4, np.float32)
+        img.pixels.foreach_get(buf)
+        return buf.reshape(h, w, 4)[::-1, :, :3]             # row 0 at the top
+
+    assert bpy.ops.densebody.view_map(what="MAP") == {"FINISHED"}
+    want = t.position_map(body.vertices_of(obj), 64, encoding="bbox").maps[0]
+    np.testing.assert_allclose(pixels(operators.VIEW_IMAGES["MAP"]), want, atol=1e-6)
+    figures = json.loads(obj.densebody.view_report)
+    mask = t.mask(64)
+    assert figures["covered"] == int(mask.sum()) and figures["pixels"] == 64 * 64
+    assert bpy.ops.densebody.view_map(what="MASK") == {"FINISHED"}
+    np.testing.assert_array_equal(pixels(operators.VIEW_IMAGES["MASK"])[:, :, 0], mask)
+    assert bpy.ops.densebody.view_map(what="ATLAS") == {"FINISHED"}
+    assert bpy.data.images[operators.VIEW_IMAGES["ATLAS"]].size[:] == (64, 64)
+    skin = bpy.data.materials.new("skin")
+    obj.data.materials.append(skin)
+    assert bpy.ops.densebody.body_material(show="MAP") == {"FINISHED"}
+    assert [m.name for m in obj.data.materials] == [body.MAP_MATERIAL]
+    assert bpy.ops.densebody.body_material(show="OWN") == {"FINISHED"}
+    assert [m.name for m in obj.data.materials] == ["skin"]
