@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 import bpy
-from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..core import job_process
 
@@ -38,7 +38,7 @@ def job_arguments(settings, options) -> list:
             "--workers", options.workers]
     if options.limit:
         args += ["--limit", options.limit]
-    if settings.images_dir:
+    if options.crops and settings.images_dir:
         args += ["--images", bpy.path.abspath(settings.images_dir)]
     return args
 
@@ -66,6 +66,9 @@ class DENSEBODY_OT_bake_dataset(bpy.types.Operator):
                          min=1, max=64, description="Processes (one a core)")
     limit: IntProperty(name="Limit", default=0, min=0,
                        description="Only the first N rows (0: all)")
+    crops: BoolProperty(name="Crop images", default=False,
+                        description="Also write each row's image cropped as DenseBody's "
+                                    "training reads it (needs every image in the Images folder)")
 
     @classmethod
     def poll(cls, context):

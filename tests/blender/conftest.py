@@ -31,6 +31,18 @@ def small_fbx(small_body, tmp_path_factory):
     return fbx, model
 
 
+def blender_env():
+    """The environment for Debian's blender without an activated venv: its embedded Python
+    finds "python3" on PATH, and a venv's pyvenv.cfg beside it brings in the venv's
+    site-packages (whose h5py carries another HDF5 than the one Blender has loaded: errors
+    and hangs)."""
+    env = {k: v for k, v in os.environ.items() if k != "VIRTUAL_ENV"}
+    env["PATH"] = os.pathsep.join(
+        p for p in env.get("PATH", "").split(os.pathsep)
+        if p and not os.path.isfile(os.path.join(os.path.dirname(p), "pyvenv.cfg")))
+    return env
+
+
 def run_script(name, *args, blender=False):
     """Run a blender_scripts entry point as a user would; returns CompletedProcess."""
     script = os.path.join(ROOT, "blender_scripts", name)
@@ -38,7 +50,8 @@ def run_script(name, *args, blender=False):
         cmd = [BLENDER, "-b", "--factory-startup", "-noaudio", "-P", script, "--", *map(str, args)]
     else:
         cmd = [sys.executable, script, *map(str, args)]
-    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600,
+                          env=blender_env() if blender else None)
 
 
 def permuted_body(body, seed=0):

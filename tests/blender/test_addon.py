@@ -12,7 +12,7 @@ import densebody_addon
 from densebody_addon.blender import body, images
 from densebody_addon.core import posmap, uvmap
 
-from .conftest import BLENDER, ROOT
+from .conftest import BLENDER, ROOT, blender_env
 
 SIZE = 64
 
@@ -242,3 +242,58 @@ def test_mesh_from_map_with_the_smpl_fit(addon, files, small_model, tmp_path):
     fitted = body.vertices_of(bpy.context.active_object)
     assert np.linalg.norm(fitted - verts, axis=1).mean() < 0.6 * np.linalg.norm(
         t.resample(np.load(path)[None].astype(np.float32), SIZE)[0] - verts, axis=1).mean()
+
+
+@pytest.mark.blender_binary
+@pytest.mark.skipif(BLENDER is None or shutil.which("xvfb-run") is None,
+                    reason="needs Debian's blender and xvfb-run")
+def test_a_users_walk_through_in_a_debian_blender_window(small_fbx, job_inputs, tmp_path):
+    """Blender 3.4.1's own window and event loop: import the FBX, a dataset row over its image
+    through the frame camera, the heat map, the map in an Image Editor split off the 3D view,
+    a pose change undone, and Bake Dataset running modally with its progress, to the end."""
+    from tests.png_reader import write_png
+    fbx, _ = small_fbx
+    data = job_inputs["data"]
+    images_dir, shots, out = tmp_path / "images", tmp_path / "shots", tmp_path / "job"
+    shots.mkdir()
+    name = data["imagename"][40]
+    (images_dir / os.path.dirname(name)).mkdir(parents=True, exist_ok=True)
+    w, h = int(np.ravel(data["width"])[0]), int(np.ravel(data["height"])[0])
+    picture = np.zeros((h, w, 3), np.uint8)
+    picture[..., 1] = 200                                 # green: found in the screenshot
+    write_png(images_dir / name, picture)
+    empty = tmp_path / "empty.blend"
+    subprocess.run([BLENDER, "-b", "--factory-startup", "--python-expr",
+                    f"import bpy; bpy.ops.wm.save_as_mainfile(filepath={str(empty)!r})"],
+                   capture_output=True, timeout=300, check=True)
+    script = os.path.join(ROOT, "tests", "blender", "gui_workflow_script.py")
+    proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1280x1280x24", BLENDER,
+                           "--factory-startup", str(empty), "-noaudio", "-P", script, "--",
+                           str(fbx), str(job_inputs["model"]), str(job_inputs["annot"]),
+                           str(images_dir), str(out), str(shots)],
+                          capture_output=True, text=True, timeout=600, env=blender_env())
+    log = proc.stdout
+    assert proc.returncode == 0 and "DONE" in log, log[-4000:] + proc.stderr[-3000:]
+    assert "Traceback" not in log + proc.stderr, log[-4000:] + proc.stderr[-3000:]
+    for step in ("import", "body", "check", "view_map"):
+        assert f"STEP {step} {{'FINISHED'}}" in log, log[-4000:]
+    assert "STEP job {'RUNNING_MODAL'}" in log                     # modal: the UI goes on
+    for panel in ("body", "pose", "map", "inspect", "dataset", "job"):
+        assert f"DRAWN VIEW3D_PT_densebody_{panel}" in log, panel
+    assert "AREA 1 DenseBody position map" in log
+    undo = json.loads(log.split("UNDO ", 1)[1].splitlines()[0])
+    assert undo == {"changed": True, "pose_back": True, "mesh_back": True}
+    statuses = [line[len("STATUS "):] for line in log.splitlines() if line.startswith("STATUS")]
+    assert any(s.endswith("/300 rows") or "rows/s" in s for s in statuses), statuses
+    assert statuses[-1] == "done: 298 frames, 2 rows skipped", statuses
+    assert (out / "annot_convert.npy").is_file()
+    over = images.load_image(shots / "2_frame_over_image.png")
+    green = (over[..., 1] > 0.6) & (over[..., 0] < 0.2) & (over[..., 2] < 0.2)
+    assert green.sum() > 20000                             # the frame's image behind the body
+    heat = images.load_image(shots / "3_heat_map.png")
+    r, b = heat[..., 0], heat[..., 2]
+    assert np.sum((b > 0.6) & (r < 0.3)) > 500 and np.sum((r > 0.6) & (b < 0.3)) > 50
+    keep = os.environ.get("DENSEBODY_KEEP_SCREENSHOTS")
+    if keep:
+        for shot in shots.glob("*.png"):
+            shutil.copy(shot, os.path.join(keep, "walk_" + shot.name))
