@@ -6,17 +6,20 @@ against tens of thousands of pixels average the noise of a prediction down, and 
 parameters as well as a mesh that is an SMPL mesh by construction.
 
 - :func:`body_jacobian`: vertices and their analytic derivatives through the LBS (Rodrigues,
-  the kinematic chain, shape and pose blend shapes, skinning).
+  the kinematic chain, shape and pose blend shapes, skinning): the reference the fast terms
+  are tested against (and it against finite differences).
+- :func:`pose_gradient`: J^T q without J, from moments of q over the skinning weights.
+- :func:`lumped_hessian`: J^T D J without the rigid share of J, from the joints' arms.
 - :func:`initial_guess`: from the ``lsq`` resample alone: scale, rotation and translation by
   Procrustes of the torso, then each joint's rotation along the chain from its own part.
-- :func:`fit_maps`: Levenberg-Marquardt per map (Gauss-Newton steps, adaptive damping) on a
-  spread subset of the covered pixels, then rounds on all of them; optional Huber loss.
+- :func:`fit_maps`: per map, a coarse Levenberg-Marquardt on spread lsq vertices, then the
+  full one on every covered pixel (exact loss and gradient, lumped Gauss-Newton matrix);
+  optional Huber loss; maps shared by forked workers.
 
 Shapes: V vertices, J joints (24), B betas used (10), P = 3J + B + scale (1 or 3) + 3.
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +27,8 @@ import numpy as np
 from .lbs import rodrigues, topological_order
 from .uvmap import fit_similarity
 
-__all__ = ["FitResult", "fit_maps", "body_jacobian", "initial_guess", "rodrigues_derivative"]
+__all__ = ["FitResult", "fit_maps", "body_jacobian", "initial_guess", "lumped_hessian",
+           "pose_gradient", "rodrigues_derivative"]
 
 
 def rodrigues_derivative(axis_angle: np.ndarray) -> np.ndarray:
@@ -101,10 +105,9 @@ class _Body:
         return _Body(self.model, self.nb, vertices)
 
 
-def body_jacobian(body: "_Body", pose, betas, with_jacobian=True, blend_terms=True):
-    """Vertices (V, 3) of one body and dV/d(pose, betas) (V, 3, 3J + B) (or None).
-    ``blend_terms=False`` leaves the pose correctives' share out of the derivatives (a third
-    of their cost, a small part of their value: good enough to steer the first rounds)."""
+def body_jacobian(body: "_Body", pose, betas, with_jacobian=True):
+    """Vertices (V, 3) of one body and dV/d(pose, betas) (V, 3, 3J + B) (or None), written
+    out term by term: the fit's reference (the fit itself never forms it)."""
     nj, nb = body.nj, body.nb
     r = np.asarray(pose, np.float64).reshape(nj, 3)
     b = np.zeros(nb)
@@ -154,11 +157,10 @@ def body_jacobian(body: "_Body", pose, betas, with_jacobian=True, blend_terms=Tr
     jac[:, :, :3 * nj] = rigid.transpose(0, 3, 1, 2).reshape(nv, 3, 3 * nj)
     # pose, blend-shape part: d points / d r_kc through the 9 features of joint k (k >= 1)
     blend_rot = blend[:, :, :3]
-    if blend_terms:
-        dfeat = d_rot[1:].reshape(nj - 1, 9, 3)                           # (J-1, 9, 3c)
-        dpoints = body.posedirs_by_joint @ dfeat                          # (J-1, 3V, 3c)
-        dpoints = dpoints.reshape(nj - 1, nv, 3, 3).transpose(1, 2, 0, 3).reshape(nv, 3, -1)
-        jac[:, :, 3:3 * nj] += _apply3(blend_rot, dpoints)
+    dfeat = d_rot[1:].reshape(nj - 1, 9, 3)                               # (J-1, 9, 3c)
+    dpoints = body.posedirs_by_joint @ dfeat                              # (J-1, 3V, 3c)
+    dpoints = dpoints.reshape(nj - 1, nv, 3, 3).transpose(1, 2, 0, 3).reshape(nv, 3, -1)
+    jac[:, :, 3:3 * nj] += _apply3(blend_rot, dpoints)
     # betas: the rest points and the joints move
     d_joints = body.joint_dirs                                            # (J, 3, B)
     d_world = np.empty_like(d_joints)
@@ -482,14 +484,14 @@ def _arms(pose: "_Pose"):
     return arm
 
 
-def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
+def lumped_hessian(pose: "_Pose", weights):
     """J^T diag(weights) J (P, P) over the vertices (each weight on all 3 coordinates): the
     Gauss-Newton matrix with R^T R lumped to its row sums (R's rows sum to one; measured: its
     eigenvalues against the true one's within 0.92-1.0). The rigid pose share never forms the
     (V, 3, 72) Jacobian: it is [arm]x omega, so its block is omega^T T(A^T W A) omega from the
     arms A (V, 72), and its coupling to the other columns an epsilon contraction of A^T W E.
-    ``blend_terms=False`` leaves the pose correctives' share out (a third of the cost; the
-    matrix of the first, far steps)."""
+    (The pose correctives' share is two thirds of the cost, and kept: without it the steps
+    on an SMPL-like body were measured 5x as many.)"""
     body = pose.body
     nj, nb = body.nj, body.nb
     nv = len(body.template)
@@ -497,20 +499,18 @@ def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
     omega, d_rot, d_shift = pose.derivatives()
     scale = pose.scale
     arm = _arms(pose).reshape(nv, 3 * nj)
-    # the other columns, ordinary, from parameter `first` on: pose correctives (3..3J), betas,
+    # the other columns, ordinary, from parameter 3 on: pose correctives (3..3J), betas,
     # scale, shift; float32 (an approximate matrix either way; half the memory traffic)
-    first = 3 if blend_terms else 3 * nj
+    first = 3
     ne = npar - first
     other = np.empty((nv, 3, ne), np.float32)
     blend_rot = (pose.blend[:, :, :3] * scale[None, :, None]).astype(np.float32)
-    k = 0
-    if blend_terms:
-        dfeat = d_rot[1:].reshape(nj - 1, 9, 3).astype(np.float32)
-        dpoints = np.empty((nv * 3, nj - 1, 3), np.float32)               # (3V, J-1, 3c)
-        np.matmul(body.posedirs_by_joint32, dfeat, out=dpoints.transpose(1, 0, 2))
-        dpoints = dpoints.reshape(nv, 3, -1)
-        k = 3 * nj - 3
-        other[:, :, :k] = np.matmul(blend_rot, dpoints)
+    dfeat = d_rot[1:].reshape(nj - 1, 9, 3).astype(np.float32)
+    dpoints = np.empty((nv * 3, nj - 1, 3), np.float32)                   # (3V, J-1, 3c)
+    np.matmul(body.posedirs_by_joint32, dfeat, out=dpoints.transpose(1, 0, 2))
+    dpoints = dpoints.reshape(nv, 3, -1)
+    k = 3 * nj - 3
+    other[:, :, :k] = np.matmul(blend_rot, dpoints)
     other[:, :, k:k + nb] = np.matmul(blend_rot, body.shapedirs32) + (
         body.weights_sparse @ d_shift.reshape(nj, 3 * nb)).reshape(nv, 3, nb) * scale[
             None, :, None]
@@ -546,7 +546,7 @@ def lumped_hessian(pose: "_Pose", weights, blend_terms=True):
 
 
 def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, slow_steps=3,
-           far=0.01, blend_terms=True):
+           far=0.01):
     """Levenberg-Marquardt on one map with the exact loss and gradient at every step and the
     lumped Gauss-Newton matrix, remade after every step that moved far and kept for up to
     ``reuse`` small ones (the gradient is exact, so an older matrix only slows convergence; it
@@ -560,7 +560,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, sl
     loss, state = residual.evaluate(pose.placed)
     q, weights = residual.vertex_terms(state)
     g = pose_gradient(pose, q)
-    h, age = lumped_hessian(pose, weights, blend_terms), 0
+    h, age = lumped_hessian(pose, weights), 0
     lam = 1e-3
     converged = False
     it = slow = 0
@@ -586,7 +586,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, sl
                 improved = True
                 break
             if age:                   # an older matrix: remake it before more damping
-                h, age = lumped_hessian(pose, weights, blend_terms), 0
+                h, age = lumped_hessian(pose, weights), 0
                 diag = np.maximum(np.diag(h), 1e-12 * max(np.diag(h).max(), 1e-300))
             else:
                 lam *= 10
@@ -604,7 +604,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, sl
         g = pose_gradient(pose, q)
         age += 1
         if gain > far or age >= reuse:
-            h, age = lumped_hessian(pose, weights, blend_terms), 0
+            h, age = lumped_hessian(pose, weights), 0
     return params, float(np.sqrt(loss / max(residual.size, 1))), it, converged
 
 

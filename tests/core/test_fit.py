@@ -46,13 +46,12 @@ def test_jacobian_matches_finite_differences(small_model, rng):
                                    err_msg=f"parameter {q}")
 
 
-def _placed_reference_jacobian(body, params, per_axis, blend_terms=True):
+def _placed_reference_jacobian(body, params, per_axis):
     """dX/dparams (V, 3, P) of X = s * V + t from body_jacobian (the one checked against
     finite differences), the independent reference of the fast terms."""
     nj, nb = body.nj, body.nb
     ns = 3 if per_axis else 1
-    verts, jac = fit.body_jacobian(body, params[:3 * nj], params[3 * nj:3 * nj + nb],
-                                   blend_terms=blend_terms)
+    verts, jac = fit.body_jacobian(body, params[:3 * nj], params[3 * nj:3 * nj + nb])
     scale = np.broadcast_to(params[3 * nj + nb:3 * nj + nb + ns], (3,))
     full = np.zeros((len(verts), 3, len(params)))
     full[:, :, :3 * nj + nb] = jac * scale[None, :, None]
@@ -85,11 +84,6 @@ def test_fast_gradient_and_lumped_matrix_equal_the_jacobian_products(small_model
     ref_h = flat.T @ (flat * np.repeat(weights, 3)[:, None])
     h = fit.lumped_hessian(pose, weights)
     np.testing.assert_allclose(h, ref_h, atol=1e-6 * np.abs(ref_h).max())   # float32 inside
-    _, rigid = _placed_reference_jacobian(body, params, per_axis, blend_terms=False)
-    flat = rigid.reshape(-1, rigid.shape[2])
-    ref_r = flat.T @ (flat * np.repeat(weights, 3)[:, None])
-    np.testing.assert_allclose(fit.lumped_hessian(pose, weights, blend_terms=False), ref_r,
-                               atol=1e-6 * np.abs(ref_r).max())
 
 
 def test_canonical_angles_keep_the_rotations(rng):
