@@ -109,6 +109,14 @@ def test_dataset_rows_pose_the_body_and_follow_the_timeline(addon, job_inputs, s
     np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
 
 
+def _registered(name):
+    try:
+        getattr(bpy.ops.densebody, name).get_rna_type()
+    except KeyError:
+        return False
+    return True
+
+
 def test_register_twice_and_unregister_leave_nothing(small_body):
     densebody_addon.register()
     densebody_addon.unregister()
@@ -119,9 +127,16 @@ def test_register_twice_and_unregister_leave_nothing(small_body):
     from densebody_addon.ui import operators
     assert operators._import_menu not in bpy.types.TOPBAR_MT_file_import._dyn_ui_initialize()
     for cls in ("DENSEBODY_OT_import_smpl_fbx", "DENSEBODY_OT_resample_check",
-                "VIEW3D_PT_densebody_dataset"):
+                "VIEW3D_PT_densebody_dataset", "VIEW3D_PT_densebody_job",
+                "DENSEBODY_OT_bake_dataset", "DENSEBODY_OT_bake_rows",
+                "DENSEBODY_OT_export_sequence", "DENSEBODY_OT_view_map",
+                "DENSEBODY_OT_body_material", "DENSEBODY_OT_use_uv_layer",
+                "DenseBodyPreferences"):
         assert cls not in dir(bpy.types), cls
     assert not hasattr(bpy.types.Scene, "densebody")
+    for name in ("add_body", "bake_dataset", "bake_rows", "export_sequence", "view_map",
+                 "use_uv_layer", "body_material", "import_smpl_fbx"):
+        assert not _registered(name), name
 
 
 def test_pose_from_files(addon, job_inputs, small_model, tmp_path):
@@ -349,3 +364,18 @@ def test_map_mask_and_atlas_in_the_image_editor_and_the_material_toggle(addon, j
     assert [m.name for m in obj.data.materials] == [body.MAP_MATERIAL]
     assert bpy.ops.densebody.body_material(show="OWN") == {"FINISHED"}
     assert [m.name for m in obj.data.materials] == ["skin"]
+
+
+def test_undo_of_a_pose_change(addon, job_inputs):
+    """A pose change is one undo step: undo gives the pose and the mesh back."""
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    pose, verts = np.array(obj.densebody.pose), body.vertices_of(obj)
+    bpy.ops.ed.undo_push(message="before")
+    assert bpy.ops.densebody.random_pose("EXEC_DEFAULT", True, seed=5, scale=0.5) == \
+        {"FINISHED"}
+    obj = bpy.context.active_object
+    assert not np.allclose(np.array(obj.densebody.pose), pose)
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    obj = bpy.context.active_object
+    np.testing.assert_allclose(np.array(obj.densebody.pose), pose)
+    np.testing.assert_allclose(body.vertices_of(obj), verts, atol=1e-7)
