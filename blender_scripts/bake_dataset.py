@@ -410,8 +410,11 @@ def _worker_main(args):
     template = UVTemplate.load(os.path.join(out, "uv_template.npz"))
     from densebody_addon.core import dataset
     k, n = _shard(args)
-    mine = _pending(out, dataset.shard_of(dataset.chunks_of(len(annot), options.limit), k, n))
-    mine = mine[args.worker_index::args.worker_count]
+    # every worker strides over the shard's whole chunk list, then drops what is done: the
+    # shares stay disjoint and complete however late a worker starts (striding over the
+    # pending list instead let a late starter, which saw fewer chunks pending, skip some)
+    mine = dataset.shard_of(dataset.chunks_of(len(annot), options.limit), k, n)
+    mine = _pending(out, mine[args.worker_index::args.worker_count])
     _work(out, options, model, template, annot, mine, lambda: os.getppid() != parent)
 
 

@@ -335,3 +335,30 @@ def test_temporaries_of_dead_runs_are_swept(job_inputs, tmp_path):
     live.write_bytes(b"in flight")
     assert run_job(*job_args(job_inputs, out, "--workers", "1")).returncode == 0
     assert not stale.exists() and live.exists()
+
+
+def test_a_late_worker_skips_no_chunk(job_inputs, tmp_path):
+    """Workers share the chunks by striding over the shard's whole list: worker 1 of 2 done
+    before worker 0 even starts (a slow Blender start), and still every chunk gets done."""
+    out = tmp_path / "out"
+    assert run_job(*job_args(job_inputs, out)).returncode == 0
+    clean = tree_digest(out)
+    chunks = dataset.chunks_of(300, None)
+    for c, _, _ in chunks:
+        os.remove(dataset.part_path(str(out), c))
+    os.remove(out / "annot_convert.npy")
+
+    def worker(index):
+        return subprocess.run([sys.executable, SCRIPT, "--worker", str(out), "--shard", "0/1",
+                               "--worker-index", str(index), "--worker-count", "2"],
+                              capture_output=True, text=True, timeout=300,
+                              env=dict(os.environ, PYTHONPATH=ROOT))
+
+    assert worker(1).returncode == 0
+    done = {c for c, _, _ in chunks if os.path.exists(dataset.part_path(str(out), c))}
+    assert done == {c for c, _, _ in chunks[1::2]}
+    assert worker(0).returncode == 0
+    missing = [c for c, _, _ in chunks if not os.path.exists(dataset.part_path(str(out), c))]
+    assert missing == [], missing
+    assert run_job(*job_args(job_inputs, out)).returncode == 0
+    assert tree_digest(out) == clean
