@@ -154,6 +154,33 @@ def _place_empties(context, points):
         empty.location = tuple(float(x) for x in p)
 
 
+class DENSEBODY_OT_step_row(bpy.types.Operator):
+    """Show the previous or next row of the annot.h5 (with Follow timeline: the frame moves)"""
+    bl_idname = "densebody.step_row"
+    bl_label = "Step Row"
+    bl_options = {"REGISTER", "UNDO"}
+
+    step: bpy.props.IntProperty(name="Step", default=1)
+
+    @classmethod
+    def poll(cls, context):
+        return active_body(context) is not None and bool(context.scene.densebody.annot_path)
+
+    def execute(self, context):
+        settings = context.scene.densebody
+        try:
+            rows = len(open_annot(settings.annot_path))
+        except (OSError, ValueError) as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        row = min(max(settings.annot_row + self.step, 0), rows - 1)
+        if settings.follow_timeline:
+            context.scene.frame_set(context.scene.frame_start + row)
+        else:
+            settings.annot_row = row
+        return {"FINISHED"}
+
+
 def follow_frame(scene):
     settings = scene.densebody
     row = max(0, scene.frame_current - scene.frame_start)
@@ -171,6 +198,7 @@ def _on_frame_change(scene, *_):
 
 
 def register():
+    bpy.utils.register_class(DENSEBODY_OT_step_row)
     if _on_frame_change not in bpy.app.handlers.frame_change_post:
         bpy.app.handlers.frame_change_post.append(_on_frame_change)
 
@@ -179,3 +207,4 @@ def unregister():
     while _on_frame_change in bpy.app.handlers.frame_change_post:
         bpy.app.handlers.frame_change_post.remove(_on_frame_change)
     _annot.cache_clear()
+    bpy.utils.unregister_class(DENSEBODY_OT_step_row)

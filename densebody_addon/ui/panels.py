@@ -122,7 +122,9 @@ class VIEW3D_PT_densebody_dataset(BodyPanel, bpy.types.Panel):
         settings = context.scene.densebody
         layout.prop(settings, "annot_path")
         row = layout.row(align=True)
+        row.operator("densebody.step_row", text="", icon="TRIA_LEFT").step = -1
         row.prop(settings, "annot_row")
+        row.operator("densebody.step_row", text="", icon="TRIA_RIGHT").step = 1
         row.prop(settings, "follow_timeline", text="", icon="TIME")
         if settings.annot_info:
             info = json.loads(settings.annot_info)

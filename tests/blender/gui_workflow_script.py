@@ -6,8 +6,10 @@ add-on, step by step on Blender's own event loop, with a screenshot of each step
 
 Steps: import the FBX (template at 128), add the body, a dataset row over its image through
 the frame camera, the resample heat map, the map in an Image Editor split off the 3D view,
-a pose change undone, and Bake Dataset run modally (progress polled while it runs).
-Prints one line per fact the test checks (STEP, STATUS, UNDO, AREA, SCREENSHOT, DONE).
+a pose change undone, Bake Dataset run modally (progress polled while it runs), then again
+into another folder, cancelled by Esc (Blender's event simulation: --enable-event-simulate)
+and run once more, which resumes. Prints one line per fact the test checks (STEP, STATUS,
+UNDO, AREA, SCREENSHOT, CANCELLED, RESUMED, DONE).
 """
 import json
 import os
@@ -167,21 +169,51 @@ def step_job():
             shoot("5_job_progress")
         return 0.2
     shoot("6_job_done")
+    # again into another folder, cancelled with Esc (a simulated key press) once it started
+    print("STEP job2", bpy.ops.densebody.bake_dataset(out_dir=job_out + "_esc", format="png8",
+                                                      size=128, workers=1), flush=True)
+    return None
+
+
+def step_escape():
+    job = dataset_job.running_job()
+    if job is not None and not job.progress.total:
+        return 0.05                                       # not started yet
+    if job is not None and "esc" not in state:
+        state["esc"] = True
+        bpy.context.window.event_simulate(type="ESC", value="PRESS")
+        return 0.2
+    if job is not None:
+        return 0.2
+    print("CANCELLED", bpy.context.scene.densebody.job_status, flush=True)
+    print("STEP job3", bpy.ops.densebody.bake_dataset(out_dir=job_out + "_esc", format="png8",
+                                                      size=128, workers=1), flush=True)
+    return None
+
+
+def step_resumed():
+    if dataset_job.running_job() is not None:
+        return 0.2
+    print("RESUMED", bpy.context.scene.densebody.job_status, flush=True)
     print("DONE", flush=True)
     bpy.ops.wm.quit_blender()
     return None
 
 
-STEPS = [step_import, step_body, step_camera, step_heat, step_undo, step_job]
+STEPS = [step_import, step_body, step_camera, step_heat, step_undo, step_job, step_escape,
+         step_resumed]
+REPEATING = (step_job, step_escape, step_resumed)
 
 
 def run():
+    """One step a call; a repeating step stays until it returns None (then the next follows
+    at once, the last one quits)."""
     while STEPS:
         delay = STEPS[0]()
-        if STEPS[0] is not step_job or delay is None:
+        if STEPS[0] not in REPEATING or delay is None:
             STEPS.pop(0)
-        if delay is None:
-            return None
+        if delay is None and STEPS and STEPS[0] in REPEATING:
+            return 0.1
         return delay
     return None
 

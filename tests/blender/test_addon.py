@@ -268,7 +268,8 @@ def test_a_users_walk_through_in_a_debian_blender_window(small_fbx, job_inputs, 
                    capture_output=True, timeout=300, check=True)
     script = os.path.join(ROOT, "tests", "blender", "gui_workflow_script.py")
     proc = subprocess.run(["xvfb-run", "-a", "-s", "-screen 0 1280x1280x24", BLENDER,
-                           "--factory-startup", str(empty), "-noaudio", "-P", script, "--",
+                           "--factory-startup", "--enable-event-simulate", str(empty),
+                           "-noaudio", "-P", script, "--",
                            str(fbx), str(job_inputs["model"]), str(job_inputs["annot"]),
                            str(images_dir), str(out), str(shots)],
                           capture_output=True, text=True, timeout=600, env=blender_env())
@@ -287,6 +288,14 @@ def test_a_users_walk_through_in_a_debian_blender_window(small_fbx, job_inputs, 
     assert any(s.endswith("/300 rows") or "rows/s" in s for s in statuses), statuses
     assert statuses[-1] == "done: 298 frames, 2 rows skipped", statuses
     assert (out / "annot_convert.npy").is_file()
+    cancelled = log.split("CANCELLED ", 1)[1].splitlines()[0]
+    assert cancelled.startswith("cancelled at ") and "again goes on" in cancelled, cancelled
+    assert log.split("RESUMED ", 1)[1].splitlines()[0] == "done: 298 frames, 2 rows skipped"
+    esc = tmp_path / "job_esc"
+    from tests.dataset_helpers import tree_digest
+    mine, theirs = tree_digest(esc), tree_digest(out)
+    del mine["job.json"], theirs["job.json"]                 # absolute paths of OUT
+    assert mine == theirs                                    # cancelled + resumed = one run
     over = images.load_image(shots / "2_frame_over_image.png")
     green = (over[..., 1] > 0.6) & (over[..., 0] < 0.2) & (over[..., 2] < 0.2)
     assert green.sum() > 20000                             # the frame's image behind the body

@@ -101,10 +101,20 @@ def test_dataset_rows_pose_the_body_and_follow_the_timeline(addon, job_inputs, s
     settings.annot_row = 5                           # a NaN row: said, and the body stays
     assert "NaN" in json.loads(settings.annot_info)["error"]
     np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
+    settings.annot_row = 12
+    assert bpy.ops.densebody.step_row(step=1) == {"FINISHED"} and settings.annot_row == 13
+    assert bpy.ops.densebody.step_row(step=-20) == {"FINISHED"} and settings.annot_row == 0
+    want13 = small_model.forward(data["pose"][13], data["shape"][13],
+                                 dtype=np.float64).vertices[0]
+    bpy.ops.densebody.step_row(step=13)
+    np.testing.assert_allclose(body.vertices_of(obj), want13, atol=1e-5)
     settings.follow_timeline = True
     scene = bpy.context.scene
     scene.frame_set(scene.frame_start + 30)
     assert settings.annot_row == 30
+    assert bpy.ops.densebody.step_row(step=1) == {"FINISHED"}
+    assert scene.frame_current == scene.frame_start + 31 and settings.annot_row == 31
+    scene.frame_set(scene.frame_start + 30)
     want = small_model.forward(data["pose"][30], data["shape"][30], dtype=np.float64).vertices[0]
     np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
 
