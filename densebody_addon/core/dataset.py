@@ -400,6 +400,46 @@ def load_dataset(out) -> dict:
     return data
 
 
+class ConvertedRows:
+    """A finished job's annot_convert.npy read like an annot.h5 (:meth:`rows` with the same
+    keys, DenseBody's conventions already applied): its kept frames in order. ``base_dir``:
+    where ``imagename`` is relative to (OUT itself when the job cropped the images into it).
+    ``width`` / ``height``: the crop's side when the images were cropped, else the box of the
+    frame's gt2d (the original size is not in the file)."""
+
+    def __init__(self, path):
+        out = os.path.dirname(os.path.abspath(os.fspath(path)))
+        self.path = os.fspath(path)
+        self.data = load_dataset(out)
+        options = self.data["producer"].get("options", {})
+        cropped = "image" in self.data
+        self.names = [str(n) for n in self.data["image" if cropped else "imagename"]]
+        self.base_dir = out if cropped else None
+        self.side = int(options.get("size", 0)) if cropped else None
+        for key in ("pose", "shape", "gt2d", "gt3d"):
+            if key not in self.data:
+                raise JobError(f"{path}: no '{key}' (expected a dataset job's annot_convert.npy)")
+
+    def __len__(self):
+        return len(self.data["pose"])
+
+    def rows(self, a, b):
+        d = self.data
+        gt2d = np.asarray(d["gt2d"][a:b], np.float64)
+        if self.side:
+            size = np.full(len(gt2d), self.side)
+        else:
+            size = np.ceil(gt2d.reshape(len(gt2d), -1).max(axis=1) * 1.1).astype(np.int64)
+        return {"pose": np.asarray(d["pose"][a:b], np.float64),
+                "shape": np.asarray(d["shape"][a:b], np.float64), "gt2d": gt2d,
+                "gt3d": np.asarray(d["gt3d"][a:b], np.float64), "width": size,
+                "height": size, "imagename": self.names[a:b],
+                "valid": np.ones(len(gt2d), bool)}
+
+    def close(self):
+        pass
+
+
 def decode_map(stored, offset, scale):
     """Stored map values (S, S, 3) (what the file holds, in [0, 1] for PNG) -> model or image
     units: ``offset + stored * scale`` (per axis)."""

@@ -21,13 +21,18 @@ GT_COLLECTION = "DenseBody gt3d"
 
 @functools.lru_cache(maxsize=2)
 def _annot(path, stamp):
+    if path.endswith(".npy"):
+        from ..core import dataset
+        return dataset.ConvertedRows(path)
     return annot.open_annot(path)
 
 
 def open_annot(path):
+    """An annot.h5, or a finished job's annot_convert.npy (read the same way)."""
     path = os.path.abspath(bpy.path.abspath(path))
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file (expected an annot.h5)")
+        raise FileNotFoundError(f"{path}: no such file (expected an annot.h5 or a job's "
+                                "annot_convert.npy)")
     return _annot(path, os.stat(path).st_mtime_ns)
 
 
@@ -74,7 +79,9 @@ def show_row(context, settings):
         info["joint_error_mm"] = float(np.linalg.norm(placed - lsp, axis=1).mean() * 1000)
         _place_empties(context, placed)
         size = (int(rows["width"][0]), int(rows["height"][0]))
-        info["image"] = _frame_camera(context, obj, settings, rows["imagename"][0], size,
+        folder = bpy.path.abspath(settings.images_dir) if settings.images_dir else \
+            getattr(data, "base_dir", None)
+        info["image"] = _frame_camera(context, obj, folder, rows["imagename"][0], size,
                                       (rot[0], scale[0], trans[0], centre[0]))
     settings.annot_info = json.dumps(info)
 
@@ -97,7 +104,7 @@ def frame_camera_matrix(alignment, size, distance=10.0):
 CAMERA = "DenseBody frame camera"
 
 
-def _frame_camera(context, obj, settings, imagename, size, alignment):
+def _frame_camera(context, obj, folder, imagename, size, alignment):
     """Place (or move) the frame camera; show the frame's image behind the body when the
     images folder has it. Returns what was shown, for the panel."""
     from mathutils import Matrix
@@ -121,8 +128,7 @@ def _frame_camera(context, obj, settings, imagename, size, alignment):
     context.scene.camera = cam
     cam.data.show_background_images = True
     shown = {"size": list(size), "file": None}
-    path = os.path.join(bpy.path.abspath(settings.images_dir), imagename) \
-        if settings.images_dir else None
+    path = os.path.join(folder, imagename) if folder else None
     if path and os.path.isfile(path):
         image = bpy.data.images.load(path, check_existing=True)
         bgs = cam.data.background_images

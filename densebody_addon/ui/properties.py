@@ -79,7 +79,8 @@ class DenseBodySceneSettings(bpy.types.PropertyGroup):
                                   description="The imported mesh's UV layer the template uses")
     annot_path: StringProperty(
         name="annot.h5", subtype="FILE_PATH", update=_on_row,
-        description="Human3.6M-style annotation (HMR's annot.h5) whose rows pose the body")
+        description="Human3.6M-style annotation (HMR's annot.h5), or a finished dataset job's "
+                    "annot_convert.npy, whose rows pose the body")
     annot_row: IntProperty(name="Row", default=0, min=0, update=_on_row,
                            description="Row of the annotation shown on the active body")
     follow_timeline: BoolProperty(

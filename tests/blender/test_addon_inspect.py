@@ -389,3 +389,21 @@ def test_undo_of_a_pose_change(addon, job_inputs):
     obj = bpy.context.active_object
     np.testing.assert_allclose(np.array(obj.densebody.pose), pose)
     np.testing.assert_allclose(body.vertices_of(obj), verts, atol=1e-7)
+
+
+def test_a_jobs_annot_convert_steps_like_an_annot(addon, job_inputs, small_model, tmp_path):
+    """Dataset Frames reads a finished job's annot_convert.npy too: its kept frames, in
+    order (the NaN rows 5 and 77 are not among them)."""
+    from tests.dataset_helpers import job_args, run_job
+    out = tmp_path / "job"
+    assert run_job(*job_args(job_inputs, out)).returncode == 0
+    obj = _body_from(job_inputs["model"], job_inputs["template"])
+    settings = bpy.context.scene.densebody
+    settings.annot_path = str(out / "annot_convert.npy")
+    data = job_inputs["data"]
+    settings.annot_row = 5                                   # frame 5 is the h5's row 6
+    want = small_model.forward(data["pose"][6], data["shape"][6], dtype=np.float64).vertices[0]
+    np.testing.assert_allclose(body.vertices_of(obj), want, atol=1e-5)
+    info = json.loads(settings.annot_info)
+    assert info["imagename"] == data["imagename"][6] and info["rows"] == 298
+    assert info["joint_error_mm"] < 1.0
