@@ -105,6 +105,19 @@ class _Body:
         return _Body(self.model, self.nb, vertices)
 
 
+def _chain(body, rot, joints):
+    """World rotations (J, 3, 3) and posed joint positions (J, 3) down the kinematic tree."""
+    world_r, world_j = np.empty_like(rot), np.empty_like(joints)
+    for j in body.order:
+        p = body.parents[j]
+        if p < 0:
+            world_r[j], world_j[j] = rot[j], joints[j]
+        else:
+            world_r[j] = world_r[p] @ rot[j]
+            world_j[j] = world_j[p] + world_r[p] @ (joints[j] - joints[p])
+    return world_r, world_j
+
+
 def body_jacobian(body: "_Body", pose, betas, with_jacobian=True):
     """Vertices (V, 3) of one body and dV/d(pose, betas) (V, 3, 3J + B) (or None), written
     out term by term: the fit's reference (the fit itself never forms it)."""
@@ -118,15 +131,7 @@ def body_jacobian(body: "_Body", pose, betas, with_jacobian=True):
     joints = body.joint_template + body.joint_dirs @ b                    # (J, 3)
     feat = (rot[1:] - np.eye(3)).reshape(-1)
     points = body.template + (body.shapedirs_flat @ b + body.posedirs_flat @ feat).reshape(nv, 3)
-    world_r = np.empty_like(rot)
-    world_j = np.empty_like(joints)
-    for j in body.order:
-        p = body.parents[j]
-        if p < 0:
-            world_r[j], world_j[j] = rot[j], joints[j]
-        else:
-            world_r[j] = world_r[p] @ rot[j]
-            world_j[j] = world_j[p] + world_r[p] @ (joints[j] - joints[p])
+    world_r, world_j = _chain(body, rot, joints)
     shift = world_j - np.einsum("jab,jb->ja", world_r, joints)            # (J, 3)
     # skinning: per vertex the weighted mix of the joints' affine maps (V, 3, 4), from one
     # product with the (sparse in effect) weights
@@ -379,15 +384,7 @@ class _Pose:
         feat = (rot[1:] - np.eye(3)).reshape(-1)
         self.points = body.template + (body.shapedirs_flat @ betas
                                        + body.posedirs_flat @ feat).reshape(nv, 3)
-        world_r, world_j = np.empty_like(rot), np.empty_like(joints)
-        for j in body.order:
-            p = body.parents[j]
-            if p < 0:
-                world_r[j], world_j[j] = rot[j], joints[j]
-            else:
-                world_r[j] = world_r[p] @ rot[j]
-                world_j[j] = world_j[p] + world_r[p] @ (joints[j] - joints[p])
-        self.world_r, self.world_j = world_r, world_j
+        self.world_r, self.world_j = world_r, world_j = _chain(body, rot, joints)
         self.shift = world_j - np.einsum("jab,jb->ja", world_r, joints)
         self.affine = np.concatenate([world_r, self.shift[:, :, None]], axis=2).reshape(nj, 12)
         self.blend = (body.weights_sparse @ self.affine).reshape(nv, 3, 4)
