@@ -7,7 +7,7 @@ The NumPy core (``densebody_addon.core``) can be used from any training script.
 bl_info = {
     "name": "DenseBody UV Position Maps",
     "author": "DenseBody tools developers",
-    "version": (0, 1, 0),
+    "version": (0, 2, 0),
     "blender": (3, 4, 0),
     "location": "View3D > Sidebar > DenseBody",
     "description": "Import SMPL, pose it with NumPy LBS, bake and inspect UV position maps",

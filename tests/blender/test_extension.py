@@ -140,3 +140,12 @@ def test_extension_preferences_survive_a_restart_and_its_operators_run(tmp_path,
                                want, atol=1e-5)
     assert "JOB done: 39 frames, 1 rows skipped" in out          # row 5 holds NaN
     assert (tmp_path / "rows.abc").stat().st_size > 0 and "DONE" in out
+
+
+def test_one_version_in_bl_info_the_manifest_and_pyproject():
+    import re
+    import densebody_addon
+    legacy = ".".join(map(str, densebody_addon.bl_info["version"]))
+    for name in ("blender_manifest.toml", "pyproject.toml"):
+        text = open(os.path.join(ROOT, name)).read()
+        assert re.search(r'^version = "([^"]+)"', text, re.M).group(1) == legacy, name
