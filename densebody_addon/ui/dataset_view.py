@@ -77,12 +77,16 @@ def show_row(context, settings):
         g = rows["gt3d"][0]
         placed = (g - g.mean(0)) @ rot[0].T + centre[0]
         info["joint_error_mm"] = float(np.linalg.norm(placed - lsp, axis=1).mean() * 1000)
-        _place_empties(context, placed)
+        alignment = (rot[0], scale[0], trans[0], centre[0])
+        if settings.frame_space == "IMAGE":
+            _place_in_image_frame(obj, alignment)
+        context.view_layer.update()
+        _place_empties(context, obj, placed)
         size = (int(rows["width"][0]), int(rows["height"][0]))
         folder = bpy.path.abspath(settings.images_dir) if settings.images_dir else \
             getattr(data, "base_dir", None)
         info["image"] = _frame_camera(context, obj, folder, rows["imagename"][0], size,
-                                      (rot[0], scale[0], trans[0], centre[0]))
+                                      alignment)
     settings.annot_info = json.dumps(info)
 
 
@@ -108,7 +112,6 @@ def _frame_camera(context, obj, folder, imagename, size, alignment):
     """Place (or move) the frame camera; show the frame's image behind the body when the
     images folder has it. Returns what was shown, for the panel."""
     from mathutils import Matrix
-    from ..blender import scene
     pose, ortho = frame_camera_matrix(alignment, size)
     cam = bpy.data.objects.get(CAMERA)
     if cam is None or cam.type != "CAMERA":
@@ -118,9 +121,7 @@ def _frame_camera(context, obj, folder, imagename, size, alignment):
     cam.data.type = "ORTHO"
     cam.data.ortho_scale = float(ortho)
     cam.data.clip_end = 100.0
-    to_world = np.eye(4)
-    to_world[:3, :3] = scene.to_blender(np.eye(3)).T            # model -> Blender axes
-    context.view_layer.update()             # the body's matrix_world after a move
+    to_world = _blender_axes()                                  # model -> Blender axes
     cam.matrix_world = obj.matrix_world @ Matrix((to_world @ pose).tolist())
     render = context.scene.render
     render.resolution_x, render.resolution_y = size
@@ -142,13 +143,40 @@ def _frame_camera(context, obj, folder, imagename, size, alignment):
     return shown
 
 
-def _place_empties(context, points):
+def image_frame_matrix(alignment):
+    """(4, 4) model-frame transform of the body into the frame's image-aligned frame, in
+    metres: DenseBody's alignment without its scale, ``R^T (x - c) + t / s`` (x right, y up,
+    z towards the viewer: Blender's front view then shows the body as the image does)."""
+    rot, scale, trans, centre = alignment
+    out = np.eye(4)
+    out[:3, :3] = rot.T
+    out[:3, 3] = trans / scale - rot.T @ centre
+    return out
+
+
+def _blender_axes():
+    from ..blender import scene
+    to_world = np.eye(4)
+    to_world[:3, :3] = scene.to_blender(np.eye(3)).T
+    return to_world
+
+
+def _place_in_image_frame(obj, alignment):
+    from mathutils import Matrix
+    to_world = _blender_axes()
+    obj.matrix_world = Matrix((to_world @ image_frame_matrix(alignment) @ to_world.T).tolist())
+
+
+def _place_empties(context, obj, points):
+    """The gt3d joints (model frame, on the body) as empties, following the body's object
+    transform (moved by the user, or into the image frame)."""
     from ..blender import scene
     coll = bpy.data.collections.get(GT_COLLECTION)
     if coll is None:
         coll = bpy.data.collections.new(GT_COLLECTION)
         context.scene.collection.children.link(coll)
-    world = scene.to_blender(points)
+    world = scene.to_blender(points) @ np.array(obj.matrix_world)[:3, :3].T + \
+        np.array(obj.matrix_world)[:3, 3]
     for name, p in zip(LSP_NAMES, world):
         key = f"gt3d {name}"
         empty = bpy.data.objects.get(key)

@@ -126,6 +126,7 @@ class VIEW3D_PT_densebody_dataset(BodyPanel, bpy.types.Panel):
         row.prop(settings, "annot_row")
         row.operator("densebody.step_row", text="", icon="TRIA_RIGHT").step = 1
         row.prop(settings, "follow_timeline", text="", icon="TIME")
+        layout.prop(settings, "frame_space", expand=True)
         if settings.annot_info:
             info = json.loads(settings.annot_info)
             box = layout.box()

@@ -58,6 +58,15 @@ def _on_row(settings, context):
     dataset_view.show_row(context, settings)
 
 
+def _on_frame_space(settings, context):
+    from . import dataset_view
+    obj = context.active_object
+    if settings.frame_space == "MODEL" and obj is not None and obj.densebody.is_body:
+        from mathutils import Matrix
+        obj.matrix_world = Matrix.Identity(4)       # back where Add Body put it
+    dataset_view.show_row(context, settings)
+
+
 def _on_follow(settings, context):
     if settings.follow_timeline:
         from . import dataset_view
@@ -88,6 +97,11 @@ class DenseBodySceneSettings(bpy.types.PropertyGroup):
         description="The scene frame picks the row (row = frame - start frame): scrub and "
                     "play the dataset like an animation")
     annot_info: StringProperty(options={"HIDDEN"})
+    frame_space: EnumProperty(
+        name="Frame", default="MODEL", update=_on_frame_space,
+        items=[("MODEL", "Model", "The body in SMPL's frame (pelvis at the origin, y up)"),
+               ("IMAGE", "Image", "The body turned and placed as the frame's image sees it "
+                "(DenseBody's alignment, in metres): the front view shows the image's layout")])
     images_dir: StringProperty(
         name="Images", subtype="DIR_PATH", update=_on_row,
         description="Folder of the dataset's images (annot.h5's imagename is relative to it): "

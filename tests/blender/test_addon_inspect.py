@@ -232,6 +232,24 @@ def test_frame_camera_sees_the_body_as_the_image_does(addon, job_inputs, small_m
     seen = np.array([world_to_camera_view(scn, cam, Vector(p))[:2] for p in world])
     np.testing.assert_allclose(seen * [w, h], aligned[:, :2], atol=1e-3)
     assert np.linalg.norm(aligned[:, :2] - rows["gt2d"][0], axis=1).mean() < 10.0
+    # the image frame: the body itself turned and placed as the image sees it, in metres
+    settings.frame_space = "IMAGE"
+    bpy.context.view_layer.update()
+    m = np.array(obj.matrix_world)
+    world = scene_mod.to_blender(lsp) @ m[:3, :3].T + m[:3, 3]
+    model_axes = world @ scene_mod.to_blender(np.eye(3)).T
+    np.testing.assert_allclose(model_axes, aligned / scale[0], atol=1e-6)
+    seen = np.array([world_to_camera_view(scn, cam, Vector(p))[:2] for p in world])
+    np.testing.assert_allclose(seen * [w, h], aligned[:, :2], atol=1e-3)
+    from densebody_addon.core.smpl import LSP_NAMES
+    settings.annot_path = str(tmp_path / "turned.h5")      # gt3d turned: the empties follow
+    bpy.context.view_layer.update()
+    m = np.array(obj.matrix_world)
+    world = scene_mod.to_blender(lsp) @ m[:3, :3].T + m[:3, 3]
+    empties = np.array([bpy.data.objects[f"gt3d {n}"].location for n in LSP_NAMES])
+    assert np.linalg.norm(empties - world, axis=1).mean() < 0.002       # metres, on the body
+    settings.frame_space = "MODEL"
+    np.testing.assert_allclose(np.array(obj.matrix_world), np.eye(4))
 
 
 def test_bake_dataset_operator_writes_what_the_command_writes(addon, job_inputs, tmp_path):
