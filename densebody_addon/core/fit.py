@@ -592,7 +592,12 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, sl
             break
         gain = (loss - loss_t) / loss
         slow = slow + 1 if gain < slow_gain else 0
-        params, pose, loss, state = _canonical(params + step, body.nj), trial, loss_t, state_t
+        stepped = params + step
+        params = _canonical(stepped, body.nj)
+        if params is not stepped:     # a joint wrapped: its derivatives follow the new angles
+            trial = _Pose(body, params, per_axis)
+            loss_t, state_t = residual.evaluate(trial.placed)
+        pose, loss, state = trial, loss_t, state_t
         if slow >= slow_steps:      # steps in a row that each gained less than slow_gain
             converged = True
             break
