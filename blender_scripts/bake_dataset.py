@@ -283,28 +283,10 @@ def _openblas_env():
             avx512 = " avx512f " in fh.read(200000)
     except OSError:
         avx512 = False
-    if avx512 and _openblas_core() not in (None, "SkylakeX", "Cooperlake", "SapphireRapids"):
+    from densebody_addon.core.blas import core_name
+    if avx512 and core_name() not in (None, "SkylakeX", "Cooperlake", "SapphireRapids"):
         env["OPENBLAS_CORETYPE"] = "SkylakeX"
     return env
-
-
-def _openblas_core():
-    """The kernel family NumPy's bundled OpenBLAS picked (None when it cannot be asked)."""
-    import ctypes
-    import glob
-    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), "..", "numpy.libs",
-                                  "*openblas*.so*"))
-    for lib in libs:
-        try:
-            handle = ctypes.CDLL(lib)
-        except OSError:
-            continue
-        for name in ("openblas_get_corename64_", "openblas_get_corename"):
-            func = getattr(handle, name, None)
-            if func is not None:
-                func.restype = ctypes.c_char_p
-                return func().decode()
-    return None
 
 
 # ---- work -------------------------------------------------------------------------------------

@@ -85,8 +85,12 @@ def show_position_map(obj, template: uvmap.UVTemplate, size: int):
     return image, encoded
 
 
+OWN_MATERIALS = "densebody_own_materials"
+
+
 def show_image(obj, image) -> None:
-    """Show ``image`` on the mesh through its UVs (the material ``MAP_MATERIAL``)."""
+    """Show ``image`` on the mesh through its UVs (the material ``MAP_MATERIAL``); the
+    materials it replaces are remembered (:func:`restore_materials`)."""
     mat = bpy.data.materials.get(MAP_MATERIAL)
     if mat is None:
         mat, tex, connect = bake.emission_material(MAP_MATERIAL, "ShaderNodeTexImage")
@@ -96,8 +100,17 @@ def show_image(obj, image) -> None:
     tex.image = image
     mat.node_tree.nodes.active = tex  # what Solid shading's Texture colour shows
     if mat.name not in obj.data.materials:
+        obj[OWN_MATERIALS] = [m.name if m else "" for m in obj.data.materials]
         obj.data.materials.clear()
         obj.data.materials.append(mat)
+
+
+def restore_materials(obj) -> None:
+    """The materials the mesh had before :func:`show_image` put the map on it."""
+    mats = obj.data.materials
+    mats.clear()
+    for name in obj.get(OWN_MATERIALS, []):
+        mats.append(bpy.data.materials.get(name) if name else None)
 
 
 def mesh_from_map(path, template: uvmap.UVTemplate, method: str = "lsq", model=None):

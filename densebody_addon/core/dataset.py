@@ -409,7 +409,6 @@ class ConvertedRows:
 
     def __init__(self, path):
         out = os.path.dirname(os.path.abspath(os.fspath(path)))
-        self.path = os.fspath(path)
         self.data = load_dataset(out)
         options = self.data["producer"].get("options", {})
         cropped = "image" in self.data
@@ -435,9 +434,6 @@ class ConvertedRows:
                 "gt3d": np.asarray(d["gt3d"][a:b], np.float64), "width": size,
                 "height": size, "imagename": self.names[a:b],
                 "valid": np.ones(len(gt2d), bool)}
-
-    def close(self):
-        pass
 
 
 def decode_map(stored, offset, scale):

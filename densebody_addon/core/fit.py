@@ -341,14 +341,14 @@ class _Residual:
     weights (V',) (with Huber's, those of the reweighted squares)."""
 
     def __init__(self, rows, target, robust=None):
-        self.pixels = rows
+        self.observed = rows
         self.target = target
         self.robust = robust
         self.size = self.target.size
         self.energy = float(np.sum(self.target * self.target))
 
     def evaluate(self, placed):
-        r = self.pixels.rows @ placed - self.target
+        r = self.observed.rows @ placed - self.target
         if self.robust is None:
             return float(np.sum(r * r)), (r, None)
         e = np.sqrt(np.sum(r * r, axis=1))
@@ -358,7 +358,7 @@ class _Residual:
 
     def vertex_terms(self, state):
         r, w = state
-        rows = self.pixels
+        rows = self.observed
         if w is None:
             return rows.rows_t @ r, rows.lumped
         return rows.rows_t @ (r * w[:, None]), rows.rows_t @ (w * (rows.rows @ np.ones(
@@ -488,7 +488,7 @@ def lumped_hessian(pose: "_Pose", weights):
     (V, 3, 72) Jacobian: it is [arm]x omega, so its block is omega^T T(A^T W A) omega from the
     arms A (V, 72), and its coupling to the other columns an epsilon contraction of A^T W E.
     (The pose correctives' share is two thirds of the cost, and kept: without it the steps
-    on an SMPL-like body were measured 5x as many.)"""
+    on an SMPL-like body were measured 4x as many.)"""
     body = pose.body
     nj, nb = body.nj, body.nb
     nv = len(body.template)
@@ -552,7 +552,7 @@ def _solve(residual, params, per_axis, max_iter, tol, reuse=3, slow_gain=0.0, sl
     the Newton decrement g^T H^-1 g (what a full step would still remove) is under ``tol`` of
     the loss, or the fit is exact, or no step lowers the loss.
     Returns (params, rms, iterations, converged)."""
-    body = residual.pixels.body
+    body = residual.observed.body
     pose = _Pose(body, params, per_axis)
     loss, state = residual.evaluate(pose.placed)
     q, weights = residual.vertex_terms(state)

@@ -157,7 +157,7 @@ def image_frame_matrix(alignment):
 def _blender_axes():
     from ..blender import scene
     to_world = np.eye(4)
-    to_world[:3, :3] = scene.to_blender(np.eye(3)).T
+    to_world[:3, :3] = scene.SMPL_TO_BLENDER
     return to_world
 
 

@@ -500,19 +500,13 @@ class DENSEBODY_OT_body_material(BodyOperator, bpy.types.Operator):
         ("OWN", "Own material", "The materials it had before the map")])
 
     def run(self, context, obj):
-        mats = obj.data.materials
-        if self.show == "MAP":
-            if not obj.densebody.template_path:
-                raise ValueError("this body has no UV template: no map to show")
-            if body.MAP_MATERIAL not in [m.name for m in mats if m]:
-                obj["densebody_own_materials"] = [m.name if m else "" for m in mats]
-            size = context.scene.densebody.map_size
-            body.show_position_map(obj, body.load_template(obj.densebody.template_path), size)
+        if self.show == "OWN":
+            body.restore_materials(obj)
             return
-        own = list(obj.get("densebody_own_materials", []))
-        mats.clear()
-        for name in own:
-            mats.append(bpy.data.materials.get(name) if name else None)
+        if not obj.densebody.template_path:
+            raise ValueError("this body has no UV template: no map to show")
+        size = context.scene.densebody.map_size
+        body.show_position_map(obj, body.load_template(obj.densebody.template_path), size)
 
 
 def _import_menu(self, context):

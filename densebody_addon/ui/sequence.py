@@ -10,7 +10,7 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, IntProperty, StringProperty
 
-from ..blender import body
+from ..blender import body, scene
 from .operators import USER_ERRORS, _message, active_body
 
 KEY_PREFIX = "row "
@@ -29,7 +29,7 @@ def bake_rows(obj, model, annot_file, first, last, frame_start):
     good = np.flatnonzero(rows["valid"])
     verts = model.forward(rows["pose"][good], rows["shape"][good][:, :model.num_betas],
                           dtype=np.float64).vertices if len(good) else np.zeros((0, 0, 3))
-    world = np.asarray(verts, np.float32) @ _to_blender_matrix().T
+    world = scene.to_blender(np.asarray(verts, np.float32))
     for k in range(last - first + 1):
         row = first + k
         if not rows["valid"][k]:
@@ -73,11 +73,6 @@ def _curves(keys):
             for bag in getattr(strip, "channelbags", ()):
                 curves += list(bag.fcurves)
     return curves or list(getattr(action, "fcurves", ()))
-
-
-def _to_blender_matrix():
-    from ..blender import scene
-    return scene.to_blender(np.eye(3)).T
 
 
 class DENSEBODY_OT_bake_rows(bpy.types.Operator):
