@@ -27,7 +27,7 @@ import os  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from densebody_addon.job.cli import main  # noqa: E402
+from densebody_addon.job.cli import exit_process, main  # noqa: E402
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

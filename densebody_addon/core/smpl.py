@@ -161,6 +161,20 @@ class SMPLOutput:
     joints: np.ndarray     # (N, J, 3) posed kinematic joints (SMPL's J_transformed)
 
 
+def _flush_subnormals(flat, block: int = 1 << 16) -> None:
+    """Values of ``flat`` (a contiguous 1-D float array) below its dtype's smallest normal
+    number set to 0, in place, a cache-sized block at a time (the model's 17 MB of
+    directions in one pass instead of three)."""
+    tiny = np.finfo(flat.dtype).tiny
+    scratch = np.empty(min(block, flat.size), flat.dtype)
+    for a in range(0, flat.size, block):
+        part = flat[a:a + block]
+        s = np.abs(part, out=scratch[:part.size])
+        small = s < tiny
+        if small.any():
+            part[small] = 0
+
+
 @dataclass
 class SMPLModel:
     """The buffers of an SMPL-style model (float64 masters) and its forward pass."""
@@ -204,21 +218,28 @@ class SMPLModel:
         """
         key = np.dtype(dtype).name
         if key not in self._buffers:
-            nv = self.num_vertices
-            cv = lambda d: d.transpose(2, 1, 0).reshape(d.shape[2], 3 * nv)  # noqa: E731
+            nv, nb = self.num_vertices, self.num_betas
+            # (B + P, 3, V) filled from the (V, 3, K) directions in one strided cast each
+            dirs = np.empty((nb + self.posedirs.shape[2], 3, nv), dtype)
+            dirs[:nb] = self.shapedirs.transpose(2, 1, 0)
+            dirs[nb:] = self.posedirs.transpose(2, 1, 0)
             joint_dirs = np.einsum("jv,vck->kjc", self.J_regressor, self.shapedirs)
-            self._buffers[key] = dict(
+            buffers = dict(
                 template_cv=self.v_template.T.reshape(-1).astype(dtype),
-                dirs_cv=np.ascontiguousarray(
-                    np.concatenate([cv(self.shapedirs), cv(self.posedirs)]), dtype=dtype),
+                dirs_cv=dirs.reshape(len(dirs), 3 * nv),
                 joint_template=(self.J_regressor @ self.v_template).reshape(-1).astype(dtype),
-                joint_dirs=joint_dirs.reshape(self.num_betas, -1).astype(dtype),
+                joint_dirs=joint_dirs.reshape(nb, -1).astype(dtype),
                 weights_t=np.ascontiguousarray(self.weights.T, dtype=dtype),
                 order=lbs.topological_order(self.parents))
-            for arr in self._buffers[key].values():
+            for arr in buffers.values():
                 if arr.dtype.kind == "f":
-                    arr[np.abs(arr) < np.finfo(arr.dtype).tiny] = 0
+                    _flush_subnormals(arr.reshape(-1))
+            self._buffers[key] = buffers
         return self._buffers[key]
+
+    def prepare(self, dtype=np.float32) -> None:
+        """Make the buffers :meth:`forward` uses in ``dtype`` now (else on its first call)."""
+        self._prepared(dtype)
 
     def forward(self, pose, betas=None, trans=None, dtype=np.float32,
                 pose_correctives=True) -> SMPLOutput:

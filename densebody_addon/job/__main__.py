@@ -19,8 +19,9 @@ if __package__ in (None, ""):    # run as a file: the package's parent folder go
     _package = os.path.dirname(_here)
     sys.path.insert(0, os.path.dirname(_package))
     import importlib
-    main = importlib.import_module(os.path.basename(_package) + ".job.cli").main
+    _cli = importlib.import_module(os.path.basename(_package) + ".job.cli")
+    main, exit_process = _cli.main, _cli.exit_process
 else:
-    from .cli import main
+    from .cli import exit_process, main
 
-sys.exit(main())
+exit_process(main())

@@ -15,7 +15,7 @@ import sys
 
 from .options import JobError, JobOptions, parse_shard
 
-__all__ = ["main", "parser", "request_from_args", "EXIT_BAD_INPUT", "EXIT_FAILED",
+__all__ = ["main", "exit_process", "parser", "request_from_args", "EXIT_BAD_INPUT", "EXIT_FAILED",
            "EXIT_INTERRUPTED"]
 
 EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 2, 1, 130
@@ -228,3 +228,19 @@ def main(argv=None) -> int:
             traceback.print_exc()  # a bug, or a failure no check foresaw
         print(line if status == EXIT_INTERRUPTED else f"error: {line}", file=sys.stderr)
         return status
+
+
+def exit_process(status: int):
+    """End the job's own process with ``status`` (the entry points' last line). Outside
+    Blender the interpreter's teardown is skipped, the standard streams flushed first: freeing
+    NumPy's, scipy's and h5py's modules is a tenth of a second of every command on this kind
+    of machine, and the job has closed each of its files before :func:`main` returns (nothing
+    of it waits for ``atexit``). Under Blender, ``sys.exit``: Blender ends itself."""
+    if "bpy" in sys.modules:
+        sys.exit(status)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):   # closed or gone: nothing to keep
+            pass
+    os._exit(status)

@@ -24,6 +24,13 @@ class JobInputs:
     template: object         # core.uvmap.UVTemplate, with the job's lookup only
     options: JobOptions
     record: dict             # what job.json holds
+    model_buffers: object = None   # the thread making the model's float32 buffers
+
+    def ready(self) -> None:
+        """Wait for the model's buffers (:func:`_model_buffers`): before any LBS or fork."""
+        if self.model_buffers is not None:
+            self.model_buffers.join()
+            self.model_buffers = None
 
 
 def _needs_bpy(options, fbx) -> str:
@@ -68,6 +75,17 @@ def _check_names(annot, options, out) -> None:
                 if not os.path.isfile(frame):
                     raise JobError(f"{annot.path}: key 'imagename': row {a + k} names {frame}, "
                                    "which does not exist")
+
+
+def _model_buffers(model):
+    """The model's float32 LBS buffers made in a thread of their own while the template, the
+    names and the output folder are checked and prepared (NumPy's casts let go of the GIL):
+    a tenth of a second of every start-up hidden on two cores."""
+    import threading
+    thread = threading.Thread(target=model.prepare, args=(np.float32,), daemon=True,
+                              name="job-model-buffers")
+    thread.start()
+    return thread
 
 
 class _Hashes:
@@ -172,6 +190,7 @@ def load_inputs(annot_path, smpl_path, out, options: JobOptions, template_path=N
                                "regressor (as HMR's neutral_smpl_with_cocoplus_reg.pkl has) for "
                                "--align image / --mesh, found none (use --align none, or HMR's "
                                "model file)") from None
+        buffers = _model_buffers(model)
         template, source = _template(template_path, fbx, smpl_path, uv_layer, options, hashes)
         _check_template(template, model, template_path or fbx, smpl_path)
         _job_lookup(template, template_path, options)
@@ -186,7 +205,8 @@ def load_inputs(annot_path, smpl_path, out, options: JobOptions, template_path=N
         raise
     options.inputs = {"annot": hashes.get(annot_path), "model": hashes.get(smpl_path),
                       **source}
-    return JobInputs(annot, model, template, options, job_record(options, annot_path, smpl_path))
+    return JobInputs(annot, model, template, options, job_record(options, annot_path, smpl_path),
+                     buffers)
 
 
 def _check_template(template, model, template_name, model_name) -> None:

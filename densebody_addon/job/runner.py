@@ -84,6 +84,7 @@ def run(request: JobRequest) -> dict:
         start = time.perf_counter()
         if pending:
             if request.workers <= 0:
+                inputs.ready()
                 work(out, options, inputs.model, inputs.template, inputs.annot, pending, tmp,
                      stop=lambda: lock.lost)
             else:
@@ -93,7 +94,7 @@ def run(request: JobRequest) -> dict:
                     # workers forked from this process: what it loaded and checked is theirs
                     # as it stands (no second start-up, no re-reading, no re-checking)
                     ctx = _ForkContext(out, options, inputs.model, inputs.template,
-                                       inputs.annot.path, chunks, pending, tmp)
+                                       inputs.annot.path, chunks, pending, tmp, inputs.ready)
                     inputs.annot.close()                 # each worker opens its own
                     try:
                         pool.run(chunks, total, left, forked=ctx)
@@ -236,14 +237,17 @@ class _ForkContext:
     """What a forked worker takes from its parent as it is: the checked options, model and
     template, the FrameMaps (sparse matrices built once), the chunks still to do."""
 
-    def __init__(self, out, options, model, template, annot_path, chunks, pending, tmp):
+    def __init__(self, out, options, model, template, annot_path, chunks, pending, tmp,
+                 model_ready=None):
         import numpy as np
         from .writers import frame_maps
         self.out, self.options, self.model, self.template = out, options, model, template
         self.annot_path, self.chunks, self.tmp = annot_path, list(chunks), tmp
         self.pending = {c for c, _, _ in pending}
-        self.frame_maps = frame_maps(options, template)
-        model.forward(np.zeros((1, 72)), np.zeros((1, 10)))    # the model's float32 buffers
+        self.frame_maps = frame_maps(options, template)   # while the model's buffers are made
+        if model_ready is not None:
+            model_ready()
+        model.prepare(np.float32)           # the workers' float32 buffers, made once here
         self.parent = os.getpid()
 
     def main(self, index: int, count: int, err_fd: int) -> int:
@@ -416,4 +420,10 @@ class _WorkerPool:
                 last = now
             if finished:
                 return
-            time.sleep(0.05)
+            # a worker's stderr closes as it ends: wait on that, not a fixed nap, so the job
+            # goes on (merge, exit) the moment its last worker is done
+            alive = [r for r, c in zip(readers, codes) if c is None and r.is_alive()]
+            if alive:
+                alive[0].join(timeout=0.05)
+            else:
+                time.sleep(0.002)

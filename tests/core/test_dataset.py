@@ -378,3 +378,28 @@ def test_a_late_worker_skips_no_chunk(job_inputs, tmp_path):
     assert missing == [], missing
     assert run_job(*job_args(job_inputs, out)).returncode == 0
     assert tree_digest(out) == clean
+
+
+@pytest.mark.parametrize("entry", ["script", "module"])
+def test_the_commands_last_words_arrive_and_its_status_is_kept(job_inputs, tmp_path, entry):
+    """The entry points end the process without the interpreter's teardown (cli.exit_process):
+    what the job said still arrives whole, its lines on a pipe and its events in a file, in
+    both entry forms, and the status is the job's own (0 done, 2 bad input)."""
+    command = ([sys.executable, SCRIPT] if entry == "script"
+               else [sys.executable, "-m", "densebody_addon.job"])
+    out, events = tmp_path / "out", tmp_path / "events.jsonl"
+    args = [a for a in job_args(job_inputs, out, "--limit", 70) if a != "--quiet"]
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    done = subprocess.run(command + [str(a) for a in args] + ["--events", str(events)],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = [x for x in done.stderr.splitlines() if x.strip()]
+    assert lines[0].startswith(f"{out}: 70 rows"), lines
+    kept = json.loads((out / "report.json").read_text())["kept"]
+    assert lines[-1].startswith(f"{out / 'annot_convert.npy'}: {kept} frames"), lines
+    said = [json.loads(x)["event"] for x in events.read_text().splitlines()]
+    assert said[0] == "start" and said[-1] == "finished", said
+    bad = subprocess.run(command + [str(a) for a in args] + ["--size", "-3"],
+                         capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert bad.returncode == 2
+    assert bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1

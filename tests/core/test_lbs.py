@@ -172,3 +172,21 @@ def test_topological_order_refuses_parents_out_of_range():
     from densebody_addon.core import lbs
     with pytest.raises(ValueError, match="out of range 0..2"):
         lbs.topological_order(np.array([-1, 0, 3]))
+
+
+def test_subnormal_flush_zeroes_exactly_the_values_below_the_smallest_normal():
+    """smpl._flush_subnormals, block by block, against its definition on one whole array:
+    every value below float32's smallest normal number (either sign) is 0, every other one
+    untouched, across block edges and a last short block."""
+    from densebody_addon.core.smpl import _flush_subnormals
+    rng = np.random.default_rng(5)
+    tiny = np.finfo(np.float32).tiny
+    x = rng.normal(size=10_007).astype(np.float32)
+    at = rng.choice(len(x), 300, replace=False)
+    x[at] = (rng.uniform(-1, 1, 300) * tiny).astype(np.float32)     # subnormal or 0
+    x[[0, 99, 100, 10_006]] = [tiny, -tiny * 0.5, np.nextafter(tiny, 0), -tiny]
+    want = np.where(np.abs(x) < tiny, np.float32(0), x)
+    got = x.copy()
+    _flush_subnormals(got, block=100)
+    assert np.array_equal(got, want) and got[0] == tiny and got[10_006] == -tiny
+    assert np.count_nonzero(got != x) == np.count_nonzero((np.abs(x) < tiny) & (x != 0))
