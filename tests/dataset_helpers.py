@@ -1,4 +1,5 @@
 """What the dataset job's tests share: running the script, its arguments, OUT's digest."""
+import contextlib
 import hashlib
 import os
 import subprocess
@@ -34,3 +35,30 @@ def tree_digest(out):
     return digests
 
 
+
+
+@contextlib.contextmanager
+def small_disk(folder, kilobytes: int):
+    """A tmpfs of ``kilobytes`` mounted on ``folder`` (made) for a test of a disk that fills;
+    yields ``grow(kilobytes)``, which remounts it larger (the user freeing space). Skips the
+    test where this process may not mount (not root, or a container that refuses)."""
+    import pytest
+    os.makedirs(folder, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={int(kilobytes)}k",
+                              "tmpfs", str(folder)], capture_output=True, text=True)
+    if mounted.returncode:
+        pytest.skip(f"cannot mount a small tmpfs here ({mounted.stderr.strip()})")
+
+    def grow(size):
+        subprocess.run(["mount", "-o", f"remount,size={int(size)}k", str(folder)], check=True)
+    try:
+        yield grow
+    finally:
+        subprocess.run(["umount", "-l", str(folder)], capture_output=True)
+
+
+def folder_kilobytes(out) -> int:
+    """The bytes of every file in ``out``, in kB (rounded up)."""
+    total = sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(out)
+                for f in files)
+    return -(-total // 1024)

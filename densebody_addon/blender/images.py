@@ -6,6 +6,7 @@ colour management touches the data.
 """
 from __future__ import annotations
 
+import errno
 import os
 
 import bpy
@@ -42,6 +43,106 @@ def _data_output_scene(file_format: str, depth: str):
     return scene
 
 
+def _why_not_writable(path) -> str:
+    """The file system's reason a file could not be written at ``path`` ("" if none is
+    seen): Blender's save says only that it failed."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        return os.strerror(errno.ENOENT) + f" ({folder})"
+    try:
+        st = os.statvfs(folder)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    if st.f_flag & os.ST_RDONLY:
+        return os.strerror(errno.EROFS)
+    if st.f_bavail == 0 or st.f_favail == 0:
+        return os.strerror(errno.ENOSPC)
+    if not os.access(folder, os.W_OK):
+        return os.strerror(errno.EACCES)
+    return ""
+
+
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_EXR_LINES = {0: 1, 1: 1, 2: 1, 3: 16, 4: 32, 5: 16, 6: 32, 7: 32, 8: 32, 9: 256}
+
+
+def _exr_complete(fh, size: int) -> bool:
+    """Whether a scan-line OpenEXR file of ``size`` bytes holds all its chunks: the header's
+    dataWindow and compression give the chunk count; the offset table's last chunk must end
+    at the file's end (a truncated file ends inside one)."""
+    import struct
+    head = fh.read(min(size, 1 << 16))
+    if head[:4] != b"\x76\x2f\x31\x01" or head[5] & 0x02:     # not EXR, or tiled
+        return head[:4] == b"\x76\x2f\x31\x01"
+    at, window, lines = 8, None, None
+    while at < len(head) and head[at] != 0:
+        name_end = head.index(b"\0", at)
+        type_end = head.index(b"\0", name_end + 1)
+        (length,) = struct.unpack_from("<i", head, type_end + 1)
+        value = type_end + 5
+        name = head[at:name_end]
+        if name == b"dataWindow":
+            window = struct.unpack_from("<4i", head, value)
+        elif name == b"compression":
+            lines = _EXR_LINES.get(head[value])
+        at = value + length
+    if window is None or lines is None or at >= len(head):
+        return False
+    chunks = -(-(window[3] - window[1] + 1) // lines)
+    table = at + 1
+    fh.seek(table)
+    offsets = struct.unpack(f"<{chunks}Q", fh.read(8 * chunks))
+    last = max(offsets)
+    if last + 8 > size:
+        return False
+    fh.seek(last)
+    _, length = struct.unpack("<ii", fh.read(8))
+    return last + 8 + length == size
+
+
+def _written_whole(path) -> bool:
+    """Whether the image file Blender wrote at ``path`` is complete: on a full disk its save
+    reports success and leaves a truncated or empty file. PNG ends with its IEND chunk, JPEG
+    with its end-of-image marker, OpenEXR with the end of its last chunk."""
+    ext = os.path.splitext(path)[1].lower()
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            if ext == ".exr":
+                return _exr_complete(fh, size)
+            tail = _PNG_END if ext == ".png" else b"\xff\xd9"
+            if size < len(tail):
+                return False
+            fh.seek(size - len(tail))
+            return fh.read() == tail
+    except (OSError, ValueError, IndexError, EOFError):
+        return False
+    except Exception:       # struct.error from a header cut short
+        return False
+
+
+def blender_save(save, tmp, path) -> None:
+    """``save()`` (Blender's image save) writing the temporary ``tmp`` of ``path``; a failure
+    is the OSError it is (a full disk, a read-only or vanished folder), naming ``path``, and
+    leaves no temporary. Blender either raises a RuntimeError without the errno or, on a full
+    disk, says nothing and leaves a truncated file: the file is checked whole
+    (:func:`_written_whole`) before it may be renamed into place."""
+    try:
+        save()
+        failure = None if _written_whole(tmp) else "the file it wrote is incomplete"
+    except RuntimeError as exc:
+        failure = " ".join(str(exc).split())
+    if failure is None:
+        return
+    reason = _why_not_writable(tmp) or failure
+    try:
+        os.remove(tmp)
+    except OSError:
+        pass
+    code = errno.ENOSPC if reason == os.strerror(errno.ENOSPC) else errno.EIO
+    raise OSError(code, f"Blender could not write the image: {reason}", os.fspath(path))
+
+
 def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
     """Write rgb (H, W, 3); PNG values must be in [0, 1] (``bits`` 8 or 16); EXR is float32.
 
@@ -60,7 +161,7 @@ def save_image(path, rgb: np.ndarray, bits: int = 16) -> None:
     img = image_from_array("densebody_map", rgb, float_buffer=not (ext == ".png" and bits == 8))
     scene = _data_output_scene(FORMATS[ext], str(bits) if ext == ".png" else "32")
     try:
-        img.save_render(tmp, scene=scene)
+        blender_save(lambda: img.save_render(tmp, scene=scene), tmp, path)
     finally:
         bpy.data.images.remove(img)
     os.replace(tmp, path)
@@ -215,9 +316,9 @@ class MapWriter:
             # colour management pass)
             self._image.filepath_raw = tmp
             self._image.file_format = "PNG"
-            self._image.save()
+            blender_save(self._image.save, tmp, path)
         else:
-            self._image.save_render(tmp, scene=self._scene)
+            blender_save(lambda: self._image.save_render(tmp, scene=self._scene), tmp, path)
         os.replace(tmp, path)
 
     def close(self):
@@ -262,7 +363,7 @@ def crop_frame(src, dst, left: int, top: int, side: int, size: int, tmp_dir=None
         tmp = temporary_name(dst, tmp_dir) + ext
         crop.filepath_raw = tmp
         crop.file_format = "JPEG" if ext in (".jpg", ".jpeg") else "PNG"
-        crop.save()
+        blender_save(crop.save, tmp, dst)
         os.replace(tmp, dst)
     finally:
         bpy.data.images.remove(img)

@@ -201,8 +201,9 @@ def ending(exc: BaseException):
         return (exc.code if isinstance(exc.code, int) else EXIT_BAD_INPUT), str(exc.code or "")
     if isinstance(exc, OSError):    # a full disk, a folder turned read-only, a lost mount
         where = f"{exc.filename}: " if exc.filename else ""
-        return EXIT_FAILED, (f"{where}{exc.strerror or exc}; what is done is kept: mend that "
-                             "and run the same command again")
+        said = " ".join(str(exc.strerror or exc).split())    # HDF5's carry a ctime() newline
+        return EXIT_FAILED, (f"{where}{said}; what is done is kept: mend that and run the same "
+                             "command again")
     said = " ".join(str(exc).split())
     return EXIT_FAILED, (f"{type(exc).__name__}: {said} (the traceback above; what is done is "
                          "kept: run the same command again to go on)")

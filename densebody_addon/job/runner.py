@@ -401,6 +401,7 @@ class _WorkerPool:
                 readers[i].join(timeout=2)
                 said = next((t for t in reversed(self.tails[i]) if t.strip()), "").strip()
                 said = said.removeprefix("error: ").split(" (the traceback above")[0]
+                said = said.split("; what is done is kept")[0]     # said once, below
                 raise JobFailed(f"a worker stopped with status {code}"
                                 + (f" ({said})" if said else "")
                                 + f"; what is done is kept: run the same command again to go on "

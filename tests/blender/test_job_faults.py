@@ -129,3 +129,54 @@ def test_bake_dataset_from_a_legacy_install_in_debian_blender(job_inputs, tmp_pa
     assert "RESULT {'FINISHED'} done: 39 frames, 1 rows skipped" in res.stdout, \
         res.stdout[-3000:] + res.stderr[-3000:]
     assert (out / "annot_convert.npy").is_file()
+
+
+@pytest.mark.parametrize("fmt", ["png16", "exr"])
+def test_a_full_disk_under_blenders_image_save_ends_in_one_line_and_resumes(
+        job_inputs, tmp_path, capsys, fmt):
+    """Blender's image save on a full disk raises nothing and leaves a truncated file (or a
+    RuntimeError without the errno): blender/images.blender_save checks the file whole, so
+    the job stops in one line naming the map, exit 1, and the resumed job is the clean one."""
+    from densebody_addon.job import cli
+    from tests.core.test_full_disk import full_disk_then_resume
+
+    def run(args):
+        capsys.readouterr()
+        code = cli.main(["bake_dataset.py", *args])
+        return code, capsys.readouterr().err.strip().splitlines()
+
+    def args_of(out):
+        args = [str(a) for a in job_args(job_inputs, out, "--workers", "0", "--limit", 200)]
+        args[args.index("--format") + 1] = fmt
+        return args
+    code, lines, again, digest, clean = full_disk_then_resume(tmp_path, args_of, run)
+    assert code == 1 and len(lines) == 1, lines
+    assert "No space left on device" in lines[0] and f".{fmt[:3]}" in lines[0], lines
+    assert again == 0 and digest == clean
+
+
+@pytest.mark.parametrize("fmt, ext", [("png8", ".png"), ("png16", ".png"), ("exr", ".exr")])
+def test_an_image_file_is_whole_only_to_its_last_byte(tmp_path, fmt, ext):
+    """images._written_whole on the files Blender's writers make: each is whole, and every
+    cut of it (empty, one byte, inside the header, half, all but the last byte) is not."""
+    from densebody_addon.blender import images
+    rng = np.random.default_rng(3)
+    writer = images.MapWriter(32, fmt, tmp_dir=tmp_path)
+    path = str(tmp_path / f"map{ext}")
+    writer.write(path, rng.random((32 * 32, 4)).astype(np.float32))
+    writer.close()
+    data = open(path, "rb").read()
+    assert images._written_whole(path)
+    for cut in (0, 1, 20, len(data) // 2, len(data) - 1):
+        short = tmp_path / f"cut{cut}{ext}"
+        short.write_bytes(data[:cut])
+        assert not images._written_whole(str(short)), cut
+    jpg = tmp_path / "frame.jpg"
+    import bpy
+    img = bpy.data.images.new("whole_check", 16, 16)
+    img.filepath_raw, img.file_format = str(jpg), "JPEG"
+    img.save()
+    bpy.data.images.remove(img)
+    assert images._written_whole(str(jpg))
+    (tmp_path / "cut.jpg").write_bytes(jpg.read_bytes()[:-1])
+    assert not images._written_whole(str(tmp_path / "cut.jpg"))

@@ -815,3 +815,34 @@ def test_merge_names_what_is_missing_or_wrong_in_the_jobs_record(job_inputs, tmp
     code, lines = run_main(capsys, "--merge", out)
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: {out / 'job.json'}: ") \
         and "unknown options ['bogus']" in lines[0], lines
+
+
+def test_progress_counts_the_rows_of_the_chunks_whose_record_is_there(tmp_path):
+    """folder.rows_done (the parent's progress while workers run, in-process here so that
+    mutation testing reaches it): the rows of each chunk whose part record exists, the short
+    last chunk with its own count; other files in parts/ (a chunk's mesh, a temporary, an
+    h5 part) count for nothing; no parts/ folder is 0 rows."""
+    out = str(tmp_path)
+    chunks = job_options.chunks_of(300, None)             # 4 x 64 and a last chunk of 44
+    assert folder.rows_done(out, chunks) == 0
+    os.makedirs(os.path.join(out, "parts"))
+    for c in (1, 4):
+        open(folder.part_path(out, c), "wb").close()
+    for name in ("mesh-000002.npy", "chunk-000003.npy.tmp", "maps-000000.h5", "chunk-3.npy"):
+        open(os.path.join(out, "parts", name), "wb").close()
+    assert folder.rows_done(out, chunks) == 64 + 44
+    assert folder.rows_done(out, chunks[:2]) == 64
+    assert folder.rows_done(out, chunks[2:4]) == 0
+
+
+@pytest.mark.parametrize("name, crop", [
+    ("s_01/frame_1.jpg", "images/s_01/frame_1.jpg"),
+    ("/s_01/frame_1.jpg", "images/s_01/frame_1.jpg"),      # DenseBody's leading '/'
+    ("./s_01//frame_1.jpg", "images/s_01/frame_1.jpg"),
+    ("frame.png", "images/frame.png")])
+def test_crop_names_mirror_the_image_names_under_images(name, crop):
+    """options.image_name (in-process: the crops themselves need Blender): a frame's crop
+    keeps the image's own name and extension under OUT/images, whatever form of the same
+    relative name the annotation spells."""
+    assert job_options.image_name(name) == crop
+    assert job_options.image_name(name, job_options.JobOptions()) == crop
