@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from densebody_addon.core import align, annot, files
-from densebody_addon.job import cli, folder, frames, inputs, options as job_options
+from densebody_addon.job import cli, events, folder, frames, inputs, options as job_options
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
@@ -846,3 +846,142 @@ def test_crop_names_mirror_the_image_names_under_images(name, crop):
     relative name the annotation spells."""
     assert job_options.image_name(name) == crop
     assert job_options.image_name(name, job_options.JobOptions()) == crop
+
+
+# ---- survivors of the session-6 mutation run (tests/MUTATION.md) ---------------------------
+def test_a_lock_holders_lease_and_slurm_counts_at_their_edges(tmp_path):
+    """lock._why_stale at the lease's exact age (not yet stale) and with SLURM restart counts
+    missing on either side (a first attempt has none: count 0)."""
+    from densebody_addon.job import lock as lock_mod
+    task = {"SLURM_ARRAY_JOB_ID": "77", "SLURM_ARRAY_TASK_ID": "3"}
+    first = lock_mod.JobLock(tmp_path, "0-of-1", host="here", environ=task, lease=60)
+    holder = {"host": "node2", "pid": 1, "slurm_job": "77", "slurm_task": "3"}
+    assert first._why_stale(holder, 60.0) is None                 # exactly the lease: live
+    assert first._why_stale(holder, 60.5) == "not refreshed for 60 s"
+    assert first._why_stale(holder, 0) is None                    # both first attempts
+    assert first._why_stale(dict(holder, slurm_restart="0"), 0) is None
+    again = lock_mod.JobLock(tmp_path, "0-of-1", host="here",
+                             environ=dict(task, SLURM_RESTART_COUNT="1"), lease=60)
+    assert again._why_stale(holder, 0) == "SLURM re-queued its task"   # 1 > none (0)
+    assert again._why_stale(dict(holder, slurm_restart="1"), 0) is None
+
+
+def test_job_progress_of_a_shard_an_error_and_other_events():
+    """events.JobProgress.read / status for every kind of event, each changing only what it
+    says, and the events kept as read."""
+    p = events.JobProgress()
+    assert p.status() == "starting..." and p.fraction == 0.0
+    start = {"event": "start", "rows": 128, "done": 64}
+    p.read(start)
+    p.read({"event": "progress", "done": 96, "total": 128, "rate": 12.0, "eta": None})
+    assert p.status() == "96/128 rows, 12 rows/s" and p.eta is None
+    p.read({"event": "note"})                                     # another kind: kept only
+    assert (p.done, p.total, p.rate, p.error, p.frames) == (96, 128, 12.0, None, None)
+    p.read({"event": "error", "message": "boom", "status": 1})
+    assert p.error == "boom" and p.status() == "failed: boom" and p.done == 96
+    assert p.events[0] is start and [e["event"] for e in p.events] == [
+        "start", "progress", "note", "error"]
+    q = events.JobProgress()
+    q.read({"event": "start", "rows": 128, "done": 0})
+    q.read({"event": "shard_done", "shard": [1, 2], "rate": None})
+    assert (q.done, q.total, q.frames, q.error) == (128, 128, None, None)
+    assert q.status() == "128/128 rows" and q.fraction == 1.0
+
+
+@pytest.mark.parametrize("data, says", [
+    ([], ["key 'job'", "an object", "list"]),
+    ({"bogus": 1, "size": 64}, ["key 'job'", "unknown options ['bogus']"]),
+    ({"format_version": "densebody-dataset-1"}, ["key 'format_version'",
+                                                 "densebody-dataset-1"]),
+    ({"inputs": ["abc"]}, ["key 'inputs'", "['abc']"]),
+    ({"inputs": {"annot": 3}}, ["key 'inputs'", "'annot': 3"]),
+    ({"format": "tiff"}, ["--format", "tiff"]),
+])
+def test_a_jobs_record_of_its_options_is_refused_unless_it_is_the_jobs_own(data, says):
+    """JobOptions.from_json (job.json's "job" object): each way it can be another job's or
+    no job's is one JobError naming the file and the key; the job's own reads back equal."""
+    with pytest.raises(job_options.JobError) as err:
+        job_options.JobOptions.from_json(data, "/out/job.json")
+    assert str(err.value).startswith("/out/job.json: "), err.value
+    for part in says:
+        assert part in str(err.value), (part, err.value)
+    opts = job_options.JobOptions(size=128, format="h5", inputs={"annot": "ab", "fbx": None})
+    assert job_options.JobOptions.from_json(opts.to_json(), "j") == opts
+    assert job_options.JobOptions.from_json({}, "j") == job_options.JobOptions()
+
+
+def test_a_fixed_encoding_without_a_range_says_what_it_needs():
+    opts = job_options.JobOptions(encoding="fixed")
+    with pytest.raises(job_options.JobError, match="--encoding fixed needs --value-range"):
+        frames.encoding_of(opts, np.zeros((1, 4, 3), np.float32))
+    opts.value_range = [-1, -2, -3, 1, 2, 3]
+    offset, scale = frames.encoding_of(opts, np.zeros((2, 4, 3), np.float32))
+    assert offset.dtype == scale.dtype == np.float64
+    assert np.array_equal(offset, [[-1, -2, -3]] * 2) and np.array_equal(scale, [[2, 4, 6]] * 2)
+
+
+@pytest.fixture(scope="module")
+def frame_template(small_body):
+    from densebody_addon.core import posmap, uvmap
+    b = small_body
+    t = uvmap.UVTemplate(b.texcoords, b.faces_vt, b.faces, b.vt_to_v, len(b.v_template),
+                         rest_vertices=b.v_template)
+    t.add_lookup(posmap.rasterized_lookup(t.texcoords, t.vt_faces, 48, 2, "extend"))
+    return t
+
+
+def _reference_map(template, size, values):
+    """The map of vertex values by its definition: each pixel the weighted sum of its
+    vertices' values (posmap.image_rows, densely, in float64); (S, S, 3)."""
+    from densebody_addon.core.posmap import image_rows
+    rows = image_rows(template.lookup(size), template.faces, template.num_vertices).toarray()
+    return (rows @ np.asarray(values, np.float64)).reshape(size, size, 3)
+
+
+@pytest.mark.parametrize("kind, levels, truncate", [("u8", 255, False), ("u16", 65535, False),
+                                                    ("u8", 255, True)])
+def test_quantised_maps_are_the_definitions_levels(frame_template, rng, kind, levels,
+                                                   truncate):
+    """FrameMaps of 8- and 16-bit levels (png8, png16, h5) against the map's definition: the
+    encoded map's levels, rounded (truncated: DenseBody's uint8(map * 255)), zero off the
+    mask; quantize, from_map and set_pixels by the same rule."""
+    t, size = frame_template, 48
+    fm = frames.FrameMaps(t, size, kind=kind, truncate=truncate)
+    verts = rng.normal(size=(t.num_vertices, 3)).astype(np.float32)
+    offset, scale = verts.min(axis=0) - 0.01, np.ptp(verts, axis=0) + 0.02
+    got = fm.render(verts, offset, scale).copy()
+    enc = (verts.astype(np.float64) - offset) / scale
+    want = np.floor(_reference_map(t, size, enc) * levels + (1e-4 if truncate else 0.5))
+    diff = np.abs(got.astype(np.int64) - want)
+    assert got.dtype == (np.uint8 if kind == "u8" else np.uint16) and got.shape == (48, 48, 3)
+    assert diff.max() <= 1 and np.count_nonzero(diff) <= 0.002 * diff.size, diff.max()
+    assert not got[~fm.mask].any() and got[fm.mask].any()
+    q = fm.quantize(np.array([[0.0, 0.5, 1.0], [1.2, -0.3, 0.25]]))
+    half = np.floor(0.5 * levels + (1e-4 if truncate else 0.5))
+    assert q.tolist() == [[0, half, levels], [levels, 0, np.floor(0.25 * levels + (
+        1e-4 if truncate else 0.5))]]
+    top_down = _reference_map(t, size, enc)
+    assert np.array_equal(fm.from_map(top_down), fm.quantize(top_down))
+    buf = np.zeros((size, size, 3), fm.dtype)
+    fm.set_pixels(buf, [0, size + 2], np.array([[1.0, 0.0, 0.5], [0.25, 0.75, 1.0]]))
+    assert buf[0, 0].tolist() == fm.quantize([1.0, 0.0, 0.5]).tolist()
+    assert buf[1, 2].tolist() == fm.quantize([0.25, 0.75, 1.0]).tolist()
+    assert np.count_nonzero(buf.any(axis=2)) == 2
+
+
+def test_blender_kind_buffers_run_bottom_up_with_the_mask_as_alpha(frame_template, rng):
+    """FrameMaps kind "blender" (Blender's pixel layout: row 0 at the bottom, a fourth
+    column 1 on the mask): render, from_map and set_pixels against the top-down map."""
+    t, size = frame_template, 48
+    fm = frames.FrameMaps(t, size, kind="blender")
+    verts = rng.normal(size=(t.num_vertices, 3)).astype(np.float32)
+    top_down = _reference_map(t, size, verts)
+    got = fm.render(verts).reshape(size, size, 4)
+    assert np.allclose(got[::-1, :, :3], top_down, atol=1e-5)
+    baked = fm.from_map(top_down).reshape(size, size, 4)
+    assert np.allclose(baked[::-1, :, :3], top_down, atol=1e-6)
+    assert np.array_equal(baked[::-1, :, 3], fm.mask.astype(np.float32))
+    buf = np.zeros((size * size, 4), np.float32)
+    fm.set_pixels(buf, [3], np.array([[0.1, 0.2, 0.3]]))
+    row = buf.reshape(size, size, 4)[size - 1, 3]
+    assert np.allclose(row, [0.1, 0.2, 0.3, 1.0]) and np.count_nonzero(buf) == 4
