@@ -48,7 +48,8 @@ bench: $(VENV)/.ready $(VENV_NP2)/.ready $(VENV)/.bench-ready
 
 # Mutation testing of the NumPy core (mutmut; not part of `make test`): see tests/MUTATION.md
 # the mutants `make mutate` runs (mutmut's name patterns; MUTANTS= for every mutant of
-# [tool.mutmut] only_mutate): fit.py and resample.py only where their tests are fast
+# [tool.mutmut] only_mutate): the job's modules, align, annot and files (tests/MUTATION.md; a
+# whole run is 3,600 mutants, hours on 2 cores; the session-6 run took a sample)
 MUTANTS ?= 'densebody_addon.job.options.*' \
 	'densebody_addon.job.frames.*' \
 	'densebody_addon.job.folder.*' \
@@ -56,19 +57,7 @@ MUTANTS ?= 'densebody_addon.job.options.*' \
 	'densebody_addon.job.events.*' \
 	'densebody_addon.core.align.*' \
 	'densebody_addon.core.annot.*' \
-	'densebody_addon.core.files.*' \
-	'densebody_addon.core.fit.x_initial_guess__mutmut_*' \
-	'densebody_addon.core.fit.x__axis_angle__mutmut_*' \
-	'densebody_addon.core.fit.x__canonical__mutmut_*' \
-	'densebody_addon.core.fit.x__spread_vertices__mutmut_*' \
-	'densebody_addon.core.fit.xǁ_Rowsǁ*' \
-	'densebody_addon.core.fit.xǁ_Residualǁ*' \
-	'densebody_addon.core.resample.x__per_vertex_mean__mutmut_*' \
-	'densebody_addon.core.resample.x_resample_bilinear__mutmut_*' \
-	'densebody_addon.core.resample.x_resample_densebody__mutmut_*' \
-	'densebody_addon.core.resample.x_umbrella_laplacian__mutmut_*' \
-	'densebody_addon.core.resample.x_closest_rotation__mutmut_*' \
-	'densebody_addon.core.resample.x__inverse_transpose__mutmut_*'
+	'densebody_addon.core.files.*'
 
 mutate: $(VENV_NP2)/.ready
 	$(PY_NP2) -m pip install -q "mutmut==3.8.1"
