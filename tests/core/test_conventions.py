@@ -982,6 +982,91 @@ def test_blender_kind_buffers_run_bottom_up_with_the_mask_as_alpha(frame_templat
     assert np.allclose(baked[::-1, :, :3], top_down, atol=1e-6)
     assert np.array_equal(baked[::-1, :, 3], fm.mask.astype(np.float32))
     buf = np.zeros((size * size, 4), np.float32)
-    fm.set_pixels(buf, [3], np.array([[0.1, 0.2, 0.3]]))
-    row = buf.reshape(size, size, 4)[size - 1, 3]
+    fm.set_pixels(buf, [2 * size + 3], np.array([[0.1, 0.2, 0.3]]))     # row 2 from the top
+    row = buf.reshape(size, size, 4)[size - 3, 3]
     assert np.allclose(row, [0.1, 0.2, 0.3, 1.0]) and np.count_nonzero(buf) == 4
+
+
+def test_the_name_checkers_own_refusals(tmp_path):
+    """options.NameChecker on its own (the annotation's reader refuses NUL and '..' first;
+    these are the checker's for every other source of names), and DenseBody's annotation
+    file never made a folder of a crop's path."""
+    def refused(name, **opts):
+        checker = job_options.NameChecker(str(tmp_path), job_options.JobOptions(**opts), "A.h5")
+        with pytest.raises(job_options.JobError) as err:
+            checker.add(7, name)
+        assert str(err.value).startswith("A.h5: key 'imagename': row 7 "), err.value
+        return str(err.value)
+    assert "a NUL byte in the name" in refused("s/a\x00.jpg")
+    assert "found '..'" in refused("s/../a.jpg")
+    assert "found '..'" in refused("s/a/..")
+    said = refused("h36m.pickle/frame.jpg", layout="densebody", images=str(tmp_path))
+    assert "where DenseBody's annotation goes" in said
+    ok = job_options.NameChecker(str(tmp_path), job_options.JobOptions(layout="densebody",
+                                                                       images=str(tmp_path)),
+                                 "A.h5")
+    ok.add(0, "h36m.pickle.d/frame.jpg")                 # a name that only starts the same
+
+
+def _chunk_rows(job_inputs, n=12):
+    a = annot.open_annot(job_inputs["annot"])
+    try:
+        rows = a.rows(0, n)
+    finally:
+        a.close()
+    keep = np.flatnonzero(rows["valid"])
+    return rows, keep
+
+
+def test_bodies_move_into_their_crops_as_the_crop_box_says(job_inputs, small_model):
+    """frames._bodies with --images (in-process: the crops themselves need Blender): each
+    row's crop is crop_box of its gt2d, and its body, alignment and gt2d are the uncropped
+    ones moved to the crop's bottom-left corner (y up) and zoomed to the map's size."""
+    rows, keep = _chunk_rows(job_inputs)
+    plain = job_options.JobOptions(size=64)
+    cropped = job_options.JobOptions(size=64, images="/frames", crop_margin=30)
+    with np.errstate(all="ignore"):
+        k0, got0 = frames._bodies(small_model, plain, rows, keep.copy(), np.zeros(12, np.int8))
+        k1, got1 = frames._bodies(small_model, cropped, rows, keep.copy(),
+                                  np.zeros(12, np.int8))
+    assert np.array_equal(k0, k1) and len(k1) == len(keep)
+    v0, lsp0, rot0, s0, t0, *_ = got0
+    v1, lsp1, rot1, s1, t1, _, _, g1, crops, _, _ = got1
+    for j, r in enumerate(k1):
+        h = rows["height"][r]
+        left, top, side = frames.crop_box(rows["gt2d"][r], h, 30)
+        assert tuple(crops[j]) == (left, top, side)
+        corner = np.array([left, h - top - side, 0.0])
+        zoom = 64 / side
+        assert np.allclose(g1[j], (rows["gt2d"][r] - corner[:2]) * zoom)
+        assert np.allclose(v1[j], (v0[j] - corner) * zoom, atol=1e-3 * zoom * side)
+        assert np.allclose(lsp1[j], (lsp0[j] - corner) * zoom, atol=1e-6 * side)
+        assert np.isclose(s1[j], s0[j] * zoom) and np.allclose(t1[j], (t0[j] - corner) * zoom)
+        assert np.array_equal(rot1[j], rot0[j])
+
+
+def test_a_crop_far_larger_than_its_frame_is_skipped_with_its_reason(job_inputs, small_model):
+    rows, keep = _chunk_rows(job_inputs)
+    r = keep[1]
+    rows["height"][r] = rows["width"][r] = 8.0     # a tiny frame around joints hundreds wide
+    reason = np.zeros(12, np.int8)
+    with np.errstate(all="ignore"):
+        kept, got = frames._bodies(small_model, job_options.JobOptions(size=64, images="/f"),
+                                   rows, keep.copy(), reason)
+    assert r not in kept and reason[r] == frames.CROP_TOO_LARGE
+    assert set(kept) == set(keep) - {r} and np.all(got[8][:, 2] >= 1)
+
+
+def test_bodies_without_alignment_are_the_models_own(job_inputs, small_model):
+    """--align none: the posed model itself, an identity alignment, nothing reflected."""
+    rows, keep = _chunk_rows(job_inputs)
+    with np.errstate(all="ignore"):
+        kept, got = frames._bodies(small_model, job_options.JobOptions(size=64, align="none"),
+                                   rows, keep.copy(), np.zeros(12, np.int8))
+    verts, lsp, rot, scale, trans, centre, reflected = got[:7]
+    want = small_model.forward(rows["pose"][kept], rows["shape"][kept]).vertices
+    assert np.array_equal(verts, want) and lsp is None
+    assert rot.shape == (len(kept), 3, 3) and np.array_equal(rot, np.broadcast_to(
+        np.eye(3), rot.shape))
+    assert np.array_equal(scale, np.ones(len(kept))) and not trans.any() and not centre.any()
+    assert reflected.dtype == bool and reflected.shape == (len(kept),) and not reflected.any()
