@@ -1070,3 +1070,57 @@ def test_bodies_without_alignment_are_the_models_own(job_inputs, small_model):
         np.eye(3), rot.shape))
     assert np.array_equal(scale, np.ones(len(kept))) and not trans.any() and not centre.any()
     assert reflected.dtype == bool and reflected.shape == (len(kept),) and not reflected.any()
+
+
+@pytest.mark.parametrize("change, ok", [
+    ({"size": 8}, True), ({"size": 7}, False), ({"size": 8192}, True), ({"size": 8193}, False),
+    ({"limit": 1}, True), ({"limit": 0}, False),
+    ({"crop_margin": 0}, True), ({"crop_margin": 100000}, True),
+    ({"crop_margin": 100001}, False), ({"crop_margin": -1}, False),
+    ({"value_range": [0, 0, 0, 1, 1, 1]}, True), ({"value_range": [0, 0, 2, 1, 1, 1]}, False),
+    ({"value_range": [0, 5, 0, 1, 1, 1]}, False), ({"value_range": [-3, -2, -1, 1, 2, 3]}, True),
+    ({"format": "h5", "h5_dtype": "uint16"}, True), ({"format": "h5", "h5_dtype": "int8"}, False),
+    ({"format": "h5", "encoding": "float", "h5_dtype": "uint8"}, False),
+    ({"format": "h5", "encoding": "float", "h5_dtype": "float16"}, True),
+    ({"format": "h5", "encoding": "bbox", "h5_dtype": "uint8"}, True),
+    ({"format": "png8", "encoding": "float"}, False), ({"format": "npy", "encoding": "float"}, True),
+    ({"dataset_name": "h36m"}, True), ({"dataset_name": "a/b"}, False),
+    ({"dataset_name": "a\\b"}, False), ({"uv_map_name": "x\x00"}, False),
+])
+def test_option_checks_at_their_edges(change, ok):
+    """JobOptions.check at each bound it holds: the last value allowed passes, the next does
+    not (one JobError line naming the flag)."""
+    opts = job_options.JobOptions(**change)
+    if ok:
+        assert opts.check() is opts
+    else:
+        with pytest.raises(job_options.JobError, match="^--"):
+            opts.check()
+
+
+def test_slurm_arrays_without_their_range_variables_are_zero_based_and_dense():
+    """parse_shard with only SLURM_ARRAY_TASK_ID and _COUNT (older SLURM, or a shell that
+    set them by hand): tasks 0..N-1, step 1; a step or range given is used; gaps refused."""
+    env = {"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "4"}
+    assert job_options.parse_shard(None, env) == (3, 4)
+    assert job_options.parse_shard(None, dict(env, SLURM_ARRAY_TASK_ID="0")) == (0, 4)
+    stepped = dict(env, SLURM_ARRAY_TASK_ID="6", SLURM_ARRAY_TASK_STEP="2")
+    assert job_options.parse_shard(None, stepped) == (3, 4)                # 0, 2, 4, 6
+    with pytest.raises(job_options.JobError, match=r"has gaps: pass --shard K/N"):
+        job_options.parse_shard(None, dict(env, SLURM_ARRAY_TASK_MAX="9"))
+    with pytest.raises(job_options.JobError, match=r"\(0-6:2, 4 tasks\) has gaps"):
+        job_options.parse_shard(None, dict(stepped, SLURM_ARRAY_TASK_ID="5"))
+    with pytest.raises(job_options.JobError, match="SLURM_ARRAY_TASK_COUNT is not"):
+        job_options.parse_shard(None, {"SLURM_ARRAY_TASK_ID": "1"})
+    assert job_options.parse_shard(None, {"slurm_array_task_id": "1"}) == (0, 1)
+
+
+def test_progress_lines_say_rate_and_eta_when_known():
+    describe = events.describe
+    base = {"event": "progress", "done": 64, "total": 300}
+    assert describe(dict(base, rate=None, eta=None)) == "  64/300 rows"
+    assert describe(dict(base, rate=31.6, eta=None)) == "  64/300 rows, 32 rows/s"
+    assert describe(dict(base, rate=31.6, eta=7.4)) == "  64/300 rows, 32 rows/s, ETA 7 s"
+    assert describe({"event": "shard_done", "shard": [1, 4], "out": "/o"}).startswith(
+        "shard 1/4 done; when every shard is: bake_dataset.py --merge /o")
+    assert describe({"event": "error", "message": "bad"}) == "error: bad"
