@@ -1124,3 +1124,28 @@ def test_progress_lines_say_rate_and_eta_when_known():
     assert describe({"event": "shard_done", "shard": [1, 4], "out": "/o"}).startswith(
         "shard 1/4 done; when every shard is: bake_dataset.py --merge /o")
     assert describe({"event": "error", "message": "bad"}) == "error: bad"
+
+
+@pytest.mark.parametrize("kind, levels", [("u8", 255), ("u16", 65535)])
+def test_a_lookup_whose_weights_leave_the_triangle_is_clipped_not_wrapped(frame_template, rng,
+                                                                          kind, levels):
+    """A template file may hold weights that sum to 1 but go negative (a pixel outside its
+    triangle; the loader checks the sums only): its map values leave [0, 1], and FrameMaps
+    clips them to the levels' ends instead of letting the cast wrap (255 + 1 -> 0)."""
+    import copy
+    t = copy.deepcopy(frame_template)
+    lk = t.lookup(48)
+    lk.bary[::3] = lk.bary[::3] * 4 - 1                       # still sums to 1, leaves [0, 1]
+    assert (lk.bary < 0).any() and np.allclose(lk.bary.sum(axis=1), 1)
+    fm = frames.FrameMaps(t, 48, kind=kind)
+    assert not fm._convex
+    verts = rng.normal(size=(t.num_vertices, 3)).astype(np.float32)
+    offset, scale = verts.min(axis=0), np.ptp(verts, axis=0)
+    got = fm.render(verts, offset, scale).astype(np.int64)
+    enc = (verts.astype(np.float64) - offset) / scale
+    exact = _reference_map(t, 48, enc) * levels + 0.5
+    want = np.clip(np.floor(exact), 0, levels)
+    assert (exact < 0).any() and (exact > levels + 1).any()      # the clips are needed
+    diff = np.abs(got - want)
+    assert diff.max() <= 1 and np.count_nonzero(diff) <= 0.005 * diff.size   # float32 sums
+    assert got[exact < -1].max() == 0 and got[exact > levels + 2].min() == levels
