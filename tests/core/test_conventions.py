@@ -1149,3 +1149,24 @@ def test_a_lookup_whose_weights_leave_the_triangle_is_clipped_not_wrapped(frame_
     diff = np.abs(got - want)
     assert diff.max() <= 1 and np.count_nonzero(diff) <= 0.005 * diff.size   # float32 sums
     assert got[exact < -1].max() == 0 and got[exact > levels + 2].min() == levels
+
+
+@pytest.mark.parametrize("shape", [(), (1,)])
+def test_a_frame_size_stored_once_is_every_rows_size(small_model, tmp_path, shape):
+    """annot.h5 files that store height and width once (a scalar or a one-element dataset,
+    every frame of a camera the same size): each chunk's rows, not only the first's, get it."""
+    from densebody_addon.core import synthetic
+    data = synthetic.make_annot(small_model, 150, seed=2)
+    data["height"] = np.full(shape, 1002.0)
+    data["width"] = np.full(shape, 998.0)
+    path = tmp_path / "annot.h5"
+    annot.write_annot(path, data)
+    a = annot.open_annot(path)
+    try:
+        for lo, hi in ((0, 64), (64, 128), (128, 150)):
+            rows = a.rows(lo, hi)
+            assert rows["height"].shape == rows["width"].shape == (hi - lo,)
+            assert np.all(rows["height"] == 1002.0) and np.all(rows["width"] == 998.0)
+            assert rows["valid"].shape == (hi - lo,)
+    finally:
+        a.close()
