@@ -55,7 +55,7 @@ def _why_not_writable(path) -> str:
         return exc.strerror or str(exc)
     if st.f_flag & os.ST_RDONLY:
         return os.strerror(errno.EROFS)
-    if st.f_bavail == 0 or st.f_favail == 0:
+    if st.f_bavail == 0 or (st.f_files and st.f_favail == 0):   # btrfs, vfat count no inodes
         return os.strerror(errno.ENOSPC)
     if not os.access(folder, os.W_OK):
         return os.strerror(errno.EACCES)
@@ -72,8 +72,10 @@ def _exr_complete(fh, size: int) -> bool:
     at the file's end (a truncated file ends inside one)."""
     import struct
     head = fh.read(min(size, 1 << 16))
-    if head[:4] != b"\x76\x2f\x31\x01" or head[5] & 0x02:     # not EXR, or tiled
-        return head[:4] == b"\x76\x2f\x31\x01"
+    if head[:4] != b"\x76\x2f\x31\x01":
+        return False
+    if head[5] & 0x1A:      # tiled, deep or multi-part: not Blender's; not judged here
+        return True
     at, window, lines = 8, None, None
     while at < len(head) and head[at] != 0:
         name_end = head.index(b"\0", at)
@@ -102,16 +104,24 @@ def _exr_complete(fh, size: int) -> bool:
 
 def _written_whole(path) -> bool:
     """Whether the image file Blender wrote at ``path`` is complete: on a full disk its save
-    reports success and leaves a truncated or empty file. PNG ends with its IEND chunk, JPEG
-    with its end-of-image marker, OpenEXR with the end of its last chunk."""
-    ext = os.path.splitext(path)[1].lower()
+    reports success and leaves a truncated or empty file. The format is told by the file's
+    first bytes, not its name (DenseBody's maps are PNG named after their .jpg frames; crops
+    of .bmp or .tif frames are PNG): PNG ends with its IEND chunk, JPEG with its end-of-image
+    marker, OpenEXR with the end of its last chunk; anything else is not whole."""
     try:
         with open(path, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
-            if ext == ".exr":
+            magic = fh.read(8)
+            if magic[:4] == b"\x76\x2f\x31\x01":
+                fh.seek(0)
                 return _exr_complete(fh, size)
-            tail = _PNG_END if ext == ".png" else b"\xff\xd9"
-            if size < len(tail):
+            if magic == b"\x89PNG\r\n\x1a\n":
+                tail = _PNG_END
+            elif magic[:2] == b"\xff\xd8":
+                tail = b"\xff\xd9"
+            else:
+                return False
+            if size < len(magic) + len(tail):
                 return False
             fh.seek(size - len(tail))
             return fh.read() == tail

@@ -228,11 +228,11 @@ class SMPLModel:
                 template_cv=self.v_template.T.reshape(-1).astype(dtype),
                 dirs_cv=dirs.reshape(len(dirs), 3 * nv),
                 joint_template=(self.J_regressor @ self.v_template).reshape(-1).astype(dtype),
-                joint_dirs=joint_dirs.reshape(nb, -1).astype(dtype),
+                joint_dirs=np.ascontiguousarray(joint_dirs.reshape(nb, -1), dtype),
                 weights_t=np.ascontiguousarray(self.weights.T, dtype=dtype),
                 order=lbs.topological_order(self.parents))
             for arr in buffers.values():
-                if arr.dtype.kind == "f":
+                if arr.dtype.kind == "f":    # each contiguous: reshape(-1) is a view of it
                     _flush_subnormals(arr.reshape(-1))
             self._buffers[key] = buffers
         return self._buffers[key]

@@ -171,6 +171,15 @@ def test_an_image_file_is_whole_only_to_its_last_byte(tmp_path, fmt, ext):
         short = tmp_path / f"cut{cut}{ext}"
         short.write_bytes(data[:cut])
         assert not images._written_whole(str(short)), cut
+    named_jpg = str(tmp_path / "densebody_map.jpg")     # DenseBody's maps: PNG named .jpg
+    writer = images.MapWriter(32, fmt, tmp_dir=tmp_path)
+    writer.write(named_jpg, rng.random((32 * 32, 4)).astype(np.float32))
+    writer.close()
+    assert images._written_whole(named_jpg)
+    (tmp_path / "cut_named.jpg").write_bytes(open(named_jpg, "rb").read()[:-3])
+    assert not images._written_whole(str(tmp_path / "cut_named.jpg"))
+    (tmp_path / "text.png").write_bytes(b"not an image at all, but long enough")
+    assert not images._written_whole(str(tmp_path / "text.png"))
     jpg = tmp_path / "frame.jpg"
     import bpy
     img = bpy.data.images.new("whole_check", 16, 16)
@@ -180,3 +189,19 @@ def test_an_image_file_is_whole_only_to_its_last_byte(tmp_path, fmt, ext):
     assert images._written_whole(str(jpg))
     (tmp_path / "cut.jpg").write_bytes(jpg.read_bytes()[:-1])
     assert not images._written_whole(str(tmp_path / "cut.jpg"))
+
+
+@pytest.mark.parametrize("ext", [".bmp", ".tif", ""])
+def test_crops_of_frames_of_any_name_are_written(tmp_path, ext):
+    """crop_frame saves PNG for every frame name that is not .jpg/.jpeg: the check that the
+    file is whole goes by its bytes, so a .bmp, .tif or extensionless crop is kept."""
+    import bpy
+    from densebody_addon.blender import images
+    src = tmp_path / "frame.png"
+    img = bpy.data.images.new("crop_source", 40, 30)
+    img.filepath_raw, img.file_format = str(src), "PNG"
+    img.save()
+    bpy.data.images.remove(img)
+    dst = tmp_path / f"crop{ext}"
+    images.crop_frame(str(src), str(dst), 2, 3, 20, 16, tmp_dir=str(tmp_path))
+    assert dst.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and images._written_whole(str(dst))

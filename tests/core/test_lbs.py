@@ -190,3 +190,21 @@ def test_subnormal_flush_zeroes_exactly_the_values_below_the_smallest_normal():
     _flush_subnormals(got, block=100)
     assert np.array_equal(got, want) and got[0] == tiny and got[10_006] == -tiny
     assert np.count_nonzero(got != x) == np.count_nonzero((np.abs(x) < tiny) & (x != 0))
+
+
+def test_the_models_buffers_hold_no_subnormal_number(small_model):
+    """SMPLModel's float32 buffers (every one, the joints' shape directions included, which
+    NumPy's einsum leaves in another memory order) are flushed of values below float32's
+    smallest normal number: directions of 1e-41 become 0, not subnormals."""
+    import copy
+    model = copy.deepcopy(small_model)
+    model._buffers = {}
+    model.shapedirs = model.shapedirs.copy()
+    model.shapedirs[:, :, 0] = 1e-41
+    buffers = model._prepared(np.float32)
+    tiny = np.finfo(np.float32).tiny
+    for name, arr in buffers.items():
+        if arr.dtype.kind == "f":
+            a = np.abs(arr)
+            assert not np.any((a > 0) & (a < tiny)), name
+    assert not buffers["joint_dirs"][0].any() and not buffers["dirs_cv"][0].any()
