@@ -100,6 +100,31 @@ def test_a_failure_under_debian_blender_exits_non_zero(job_inputs, tmp_path):
     assert res.stderr.strip().splitlines()[-1].startswith(f"error: {out / 'parts'}: File exists")
 
 
+@needs_blender
+def test_densebody_maps_through_blenders_png_writer_in_debian_blender(job_inputs, tmp_path):
+    """--layout densebody under Debian's Blender (no fpng: Blender's own PNG save): its maps
+    are PNG named after their .jpg frames, and each is judged whole by its bytes, kept, and
+    decodes to the map the fpng writer makes of the same row."""
+    out = tmp_path / "out"
+    args = [a for a in job_args(job_inputs, out, "--workers", "0", "--limit", 40,
+                                "--layout", "densebody")]
+    args[args.index("--format") + 1] = "png8"
+    cmd = [BLENDER, "-b", "--factory-startup", "-noaudio", "--python-exit-code", "1", "-P",
+           SCRIPT, "--", *map(str, args)]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300,
+                         env=blender_env())
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    maps = sorted((out / "human36m_UV_map_smpl_fbx").rglob("*.*"))
+    assert len(maps) >= 30 and all(m.read_bytes()[:4] == b"\x89PNG" for m in maps)
+    fast = tmp_path / "fast"
+    fast_args = [str(a) for a in args]
+    fast_args[fast_args.index("--out") + 1] = str(fast)
+    if run_job(*fast_args).returncode == 0:          # where fpng is installed
+        for m in maps[:5]:
+            other = fast / m.relative_to(out)
+            assert np.array_equal(read_png(str(m))[0], read_png(str(other))[0]), m
+
+
 LEGACY = """
 import sys, bpy, addon_utils
 annot, model, template, out = sys.argv[sys.argv.index("--") + 1:]
