@@ -1170,3 +1170,78 @@ def test_a_frame_size_stored_once_is_every_rows_size(small_model, tmp_path, shap
             assert rows["valid"].shape == (hi - lo,)
     finally:
         a.close()
+
+
+def test_gt3d_stored_as_joints_by_xyz_reads_as_the_flat_layout(small_model, tmp_path):
+    """annot.h5 files differ in gt3d's layout: HMR's writer stores (N, 42), others (N, 14, 3);
+    both read to the same rows."""
+    from densebody_addon.core import synthetic
+    data = synthetic.make_annot(small_model, 70, seed=4)
+    flat, nested = tmp_path / "flat.h5", tmp_path / "nested.h5"
+    annot.write_annot(flat, data)
+    annot.write_annot(nested, dict(data, gt3d=data["gt3d"].reshape(-1, 14, 3)))
+    with annot.open_annot(flat) as a, annot.open_annot(nested) as b:
+        for lo, hi in ((0, 64), (64, 70)):
+            ra, rb = a.rows(lo, hi), b.rows(lo, hi)
+            assert np.array_equal(ra["gt3d"], rb["gt3d"]) and np.array_equal(ra["gt2d"],
+                                                                             rb["gt2d"])
+
+
+def test_a_group_where_a_table_goes_and_undecodable_names_are_one_error(small_model,
+                                                                        tmp_path):
+    """An annot.h5 with a group at a table's key, or image names that are not UTF-8: an
+    AnnotError naming the file and the key, not a TypeError."""
+    import h5py
+    from densebody_addon.core import synthetic
+    data = synthetic.make_annot(small_model, 10, seed=5)
+    path = tmp_path / "group.h5"
+    annot.write_annot(path, data)
+    with h5py.File(path, "a") as fh:
+        del fh["pose"]
+        fh.create_group("pose")
+    with pytest.raises(annot.AnnotError, match=r"group\.h5.*'pose'"):
+        annot.open_annot(path)
+    names = tmp_path / "names.h5"
+    annot.write_annot(names, data)
+    with h5py.File(names, "a") as fh:
+        raw = fh["imagename"][()]
+        raw[3] = b"\xff\xfe.jpg"
+        del fh["imagename"]
+        fh["imagename"] = raw
+    with annot.open_annot(names) as a:
+        with pytest.raises(annot.AnnotError, match=r"names\.h5.*'imagename'.*row 3"):
+            a.names(0, 10)
+
+
+def test_progress_lines_end_each_line_where_no_terminal_is_watching(capsys, tmp_path):
+    """events.Reporter: a progress line ends in "\\r" (overwritten) only on a terminal; to a
+    pipe or file (a cluster's log) every line ends in a newline."""
+    rep = events.Reporter(None, quiet=False)
+    rep.emit("progress", done=1, total=4, rate=None, eta=None)
+    rep.emit("progress", done=2, total=4, rate=None, eta=None)
+    err = capsys.readouterr().err
+    assert "\r" not in err and err == "  1/4 rows\n  2/4 rows\n"
+
+
+def test_report_counts_the_jobs_rows(job_inputs, tmp_path, capsys):
+    out = tmp_path / "out"
+    code, _ = run_main(capsys, *job_args(job_inputs, out, "--workers", "0", "--limit", 100))
+    report = json.loads((out / "report.json").read_text())
+    assert code == 0 and report["rows"] == 100
+    assert report["kept"] + report["skipped"] == 100
+
+
+def test_small_but_real_joint_spreads_are_not_flat(job_inputs):
+    """frames.screen_rows refuses points and lines (no spread to align to), not small bodies:
+    the same frames with gt3d shrunk to a tenth (a child far away, a crouch) are all kept."""
+    rows, keep = _chunk_rows(job_inputs)
+    small = dict(rows, gt3d=rows["gt3d"] * 0.1)
+    assert np.array_equal(frames.screen_rows(small) == 0, frames.screen_rows(rows) == 0)
+    assert (frames.screen_rows(small)[keep] == 0).all()
+
+
+def test_a_name_whose_grandparent_folder_is_another_names_file(tmp_path):
+    checker = job_options.NameChecker(str(tmp_path), job_options.JobOptions(format="npy"), "A")
+    checker.add(0, "d/e.jpg")                               # writes maps/d/e.npy
+    with pytest.raises(job_options.JobError, match="needs the folder"):
+        checker.add(1, "d/e.npy/f/g.jpg")                   # needs maps/d/e.npy/ as a folder
