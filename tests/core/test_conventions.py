@@ -1084,7 +1084,8 @@ def test_bodies_without_alignment_are_the_models_own(job_inputs, small_model):
     ({"format": "h5", "encoding": "float", "h5_dtype": "float16"}, True),
     ({"format": "h5", "encoding": "bbox", "h5_dtype": "uint8"}, True),
     ({"format": "png8", "encoding": "float"}, False), ({"format": "npy", "encoding": "float"}, True),
-    ({"dataset_name": "h36m"}, True), ({"dataset_name": "a/b"}, False),
+    ({"dataset_name": "h36m"}, True), ({"dataset_name": "Xsens_XX"}, True),
+    ({"dataset_name": "a/b"}, False),
     ({"dataset_name": "a\\b"}, False), ({"uv_map_name": "x\x00"}, False),
 ])
 def test_option_checks_at_their_edges(change, ok):
@@ -1113,6 +1114,9 @@ def test_slurm_arrays_without_their_range_variables_are_zero_based_and_dense():
     with pytest.raises(job_options.JobError, match="SLURM_ARRAY_TASK_COUNT is not"):
         job_options.parse_shard(None, {"SLURM_ARRAY_TASK_ID": "1"})
     assert job_options.parse_shard(None, {"slurm_array_task_id": "1"}) == (0, 1)
+    one_based = dict(env, SLURM_ARRAY_TASK_ID="4", SLURM_ARRAY_TASK_MIN="1",
+                     SLURM_ARRAY_TASK_MAX="4")                           # --array=1-4
+    assert job_options.parse_shard(None, one_based) == (3, 4)
 
 
 def test_progress_lines_say_rate_and_eta_when_known():
