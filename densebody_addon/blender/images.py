@@ -337,18 +337,28 @@ class MapWriter:
             self._image = None
 
 
+class UnreadableImage(ValueError):
+    """An image file Blender cannot decode (its loader returns an empty image, no error)."""
+
+
 def crop_frame(src, dst, left: int, top: int, side: int, size: int, tmp_dir=None) -> None:
     """The square ``side`` x ``side`` crop of the image file ``src`` whose top-left pixel is
     (``left``, ``top``) (black where it leaves the frame), resized by Blender to ``size`` and
     saved to ``dst`` in the format its extension names (JPEG or PNG), through a temporary name.
-    Pixel values are copied as stored (no colour conversion)."""
+    Pixel values are copied as stored (no colour conversion). A file that does not decode is
+    an :class:`UnreadableImage` (Blender would give a black crop of it)."""
     from ..core.files import temporary_name
     src, dst = os.fspath(src), os.fspath(dst)
-    img = bpy.data.images.load(src, check_existing=False)
+    try:
+        img = bpy.data.images.load(src, check_existing=False)
+    except RuntimeError as exc:
+        raise UnreadableImage(f"{src}: {' '.join(str(exc).split())}") from None
     crop = None
     try:
         w, h = img.size
         channels = img.channels
+        if not (w and h and channels):     # a corrupt file "loads" as an empty image
+            raise UnreadableImage(f"{src}: not an image Blender can decode")
         px = np.empty(w * h * channels, np.float32)
         img.pixels.foreach_get(px)
         frame = px.reshape(h, w, channels)[::-1]                 # row 0 at the top

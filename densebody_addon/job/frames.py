@@ -24,8 +24,8 @@ import numpy as np
 from ..core import align as align_mod
 from .options import JobOptions, image_name, map_name
 
-__all__ = ["PART_DTYPE", "SKIP_REASONS", "FrameMaps", "crop_box", "encoding_of", "screen_rows",
-           "process_chunk"]
+__all__ = ["PART_DTYPE", "SKIP_REASONS", "FrameMaps", "FrameUnreadable", "crop_box",
+           "encoding_of", "screen_rows", "process_chunk"]
 
 PART_DTYPE = np.dtype([
     ("row", "<i8"), ("kept", "?"), ("reflected", "?"), ("skip", "i1"), ("gt2d", "<f8", (14, 2)),
@@ -35,7 +35,7 @@ PART_DTYPE = np.dtype([
 
 NONFINITE, OUT_OF_RANGE, DEGENERATE, ALIGN_FAILED, OVERFLOW, CROP_TOO_LARGE, OUTSIDE_VALUE_RANGE \
     = range(1, 8)
-SMALL_FRAME = 8
+SMALL_FRAME, UNREADABLE_FRAME = 8, 9
 SKIP_REASONS = {
     NONFINITE: "non-finite values in pose, shape, gt2d, gt3d, height or width",
     OUT_OF_RANGE: "values no real dataset holds (|pose| > 4 pi, |shape| > 20, height or width "
@@ -47,7 +47,12 @@ SKIP_REASONS = {
     OUTSIDE_VALUE_RANGE: "body outside --value-range",
     SMALL_FRAME: "frame not larger than --size in both dimensions (DenseBody's washing rule, "
                  "--densebody-frames)",
+    UNREADABLE_FRAME: "frame image that does not decode (--images)",
 }
+
+
+class FrameUnreadable(Exception):
+    """A frame image (--images) that does not decode: its row is skipped, not the job."""
 POSE_MAX = 4 * np.pi        # axis-angle components: real data stay within one turn
 SHAPE_MAX = 20.0            # betas: real bodies lie within about +-5
 SIZE_MIN, SIZE_MAX = 1.0, 100000.0
@@ -302,7 +307,11 @@ def process_chunk(model, template, options: JobOptions, rows: dict, first_row: i
                 fill = frame_maps.densebody_fill = block_fill(template, options.size)
         for j, r in enumerate(keep):
             if crop_image is not None:
-                crop_image(names[r], image_name(names[r], options), *crops[j])
+                try:
+                    crop_image(names[r], image_name(names[r], options), *crops[j])
+                except FrameUnreadable:
+                    reason[r] = UNREADABLE_FRAME      # no crop, so no map: the row is skipped
+                    continue
             if bake is None:   # encoded (float32) by the FrameMaps, in its own buffer
                 flip = slice(None, None, -1) if densebody else slice(None)
                 buf = frame_maps.render(verts[j][:, flip], offset[j][flip], map_scale[j][flip])
@@ -321,6 +330,13 @@ def process_chunk(model, template, options: JobOptions, rows: dict, first_row: i
                     vals = (verts[j][owner] - offset[j]) / map_scale[j]
                     frame_maps.set_pixels(buf, pix, vals[:, ::-1])
             write_map(map_name(names[r], options), buf)
+        written = reason[keep] == 0
+        if not written.all():
+            keep = keep[written]
+            gt2d, crops, offset, map_scale, rot, scale, trans, centre, reflected, verts, lsp = (
+                a[written] if a is not None else None
+                for a in (gt2d, crops, offset, map_scale, np.asarray(rot), scale, trans,
+                          centre, reflected, verts, lsp))
         part["gt2d"][keep] = gt2d
         part["crop"][keep] = crops
         part["gt3d"][keep] = rows["gt3d"][keep]

@@ -175,7 +175,8 @@ def map_writer(options, tmp_dir=None, out=None):
 
 
 def frame_cropper(options, out, tmp_dir=None):
-    """``crop(imagename, relative path, left, top, side)`` for ``--images``, else None."""
+    """``crop(imagename, relative path, left, top, side)`` for ``--images``, else None; a frame
+    that does not decode is a :class:`.frames.FrameUnreadable` (its row is skipped)."""
     if not options.images:
         return None
     import_bpy()
@@ -183,9 +184,13 @@ def frame_cropper(options, out, tmp_dir=None):
     from .options import normalise_name
 
     def crop(name, rel, left, top, side):
-        images.crop_frame(os.path.join(options.images, normalise_name(name)),
-                          os.path.join(out, rel), int(left), int(top), int(side), options.size,
-                          tmp_dir=tmp_dir)
+        from .frames import FrameUnreadable
+        try:
+            images.crop_frame(os.path.join(options.images, normalise_name(name)),
+                              os.path.join(out, rel), int(left), int(top), int(side),
+                              options.size, tmp_dir=tmp_dir)
+        except images.UnreadableImage as exc:
+            raise FrameUnreadable(str(exc)) from None
     return crop
 
 

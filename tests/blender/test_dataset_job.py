@@ -1,5 +1,6 @@
 """The dataset job with Blender: PNG / EXR files, Cycles as the engine, the FBX route, Debian's
 Blender 3.4.1 as the binary."""
+import json
 import os
 import subprocess
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from densebody_addon.core import align, dataset
-from tests.dataset_helpers import ROOT, SCRIPT, job_args, run_job
+from tests.dataset_helpers import ROOT, SCRIPT, job_args, run_job, tree_digest
 from tests.png_reader import read_png
 
 from .conftest import BLENDER
@@ -207,3 +208,42 @@ def test_the_demo_writes_the_same_bytes_twice(tmp_path):
                         for p in sorted(out.rglob("*")) if p.is_file() and p.suffix != ".log"})
     assert digests[0] == digests[1]
     assert "inputs/basicModel_m_lbs_10_207_0_v1.0.2.fbx" in digests[0]
+
+
+def test_a_frame_that_does_not_decode_skips_its_row_not_the_job(job_inputs, small_model,
+                                                                tmp_path):
+    """--images with one frame file that is not an image (Blender's loader gives an empty
+    image for it, and its crop would be black): that row is skipped with its reason in
+    report.json, no crop or map of it is written, every other row is; the same command again
+    changes nothing."""
+    from densebody_addon.blender import images
+    from densebody_addon.core import annot, synthetic
+    from densebody_addon.job import frames as frames_mod
+    data = synthetic.make_annot(small_model, 6, seed=12)
+    annot.write_annot(tmp_path / "annot.h5", data)
+    folder = tmp_path / "frames"
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in data["imagename"]]
+    for name in names:
+        images.save_image(folder / (name + ".png"), np.full((1000, 1000, 3), 0.5, np.float32),
+                          8)
+        os.replace(folder / (name + ".png"), folder / name)
+    (folder / names[2]).write_bytes(b"\xff\xd8 this was a frame before the disk went bad")
+    inputs = dict(job_inputs, annot=tmp_path / "annot.h5")
+    out = tmp_path / "out"
+    args = job_args(inputs, out, "--format", "png8", "--images", folder, "--workers", "1")
+    res = run_job(*args)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    skipped = {s["row"]: s["reason"] for s in report["skipped_rows"]} \
+        if "skipped_rows" in report else None
+    assert skipped is not None, report.keys()
+    assert skipped.get(2) == frames_mod.SKIP_REASONS[frames_mod.UNREADABLE_FRAME], skipped
+    ds = dataset.load_dataset(out)
+    assert names[2] not in [str(n) for n in ds["imagename"]]
+    assert len(ds["imagename"]) == 6 - len(skipped)
+    assert not (out / "images" / names[2]).exists()
+    for k in range(len(ds["imagename"])):
+        crop = images.load_image(out / ds["image"][k])
+        assert crop.shape[:2] == (64, 64) and 0.3 < crop.mean() < 0.6     # grey, not black
+    before = tree_digest(out)
+    assert run_job(*args).returncode == 0 and tree_digest(out) == before

@@ -1249,3 +1249,41 @@ def test_a_name_whose_grandparent_folder_is_another_names_file(tmp_path):
     checker.add(0, "d/e.jpg")                               # writes maps/d/e.npy
     with pytest.raises(job_options.JobError, match="needs the folder"):
         checker.add(1, "d/e.npy/f/g.jpg")                   # needs maps/d/e.npy/ as a folder
+
+
+def test_a_frame_that_does_not_decode_leaves_its_chunk_without_that_row(job_inputs,
+                                                                       small_model):
+    """frames.process_chunk with a cropper that cannot decode one frame (in-process, the crop
+    itself needs Blender): that row is skipped (UNREADABLE_FRAME), no map of it is written,
+    and the other rows' records are those of the chunk where every frame decodes."""
+    from densebody_addon.core.uvmap import UVTemplate
+    rows, keep = _chunk_rows(job_inputs)
+    template = UVTemplate.load(job_inputs["template"])
+    opts = job_options.JobOptions(size=64, format="png8", images="/frames", mesh=True)
+    fm = frames.FrameMaps(template, 64, kind="u8")
+    bad = rows["imagename"][keep[2]]
+
+    def run(failing):
+        written = {}
+
+        def crop(name, rel, left, top, side):
+            if name == failing:
+                raise frames.FrameUnreadable(f"/frames/{name}: not an image")
+        with np.errstate(all="ignore"):
+            part, meshes, joints = frames.process_chunk(
+                small_model, template, opts, rows, 0,
+                lambda rel, buf: written.__setitem__(rel, buf.copy()), fm, crop_image=crop)
+        assert len(meshes) == len(joints) == part["kept"].sum()     # --mesh: kept rows only
+        return part, written
+    good, maps = run(None)
+    part, some = run(bad)
+    skipped = part[keep[2]]       # a skipped row's record: its row number and reason only
+    assert not skipped["gt2d"].any() and not skipped["crop"].any() and not skipped[
+        "map_scale"].any()
+    assert part["skip"][keep[2]] == frames.UNREADABLE_FRAME and not part["kept"][keep[2]]
+    assert set(some) == set(maps) - {job_options.map_name(bad, opts)}
+    others = part["kept"]
+    assert np.array_equal(others, good["kept"] & (np.arange(len(part)) != keep[2]))
+    assert np.array_equal(part[others], good[others])
+    for rel, buf in some.items():
+        assert np.array_equal(buf, maps[rel])
