@@ -1287,3 +1287,39 @@ def test_a_frame_that_does_not_decode_leaves_its_chunk_without_that_row(job_inpu
     assert np.array_equal(part[others], good[others])
     for rel, buf in some.items():
         assert np.array_equal(buf, maps[rel])
+
+
+def test_events_on_a_standard_descriptor_leave_it_open():
+    """--events-fd 1 or 2: the stream is a duplicate, and the job's own stdout / stderr stay
+    open (only a descriptor above 2, handed over for the events alone, is closed)."""
+    for fd in (1, 2):
+        stream = events.open_events(fd=fd)
+        try:
+            os.fstat(fd)                                   # still the job's own
+        finally:
+            stream.close()
+        os.fstat(fd)
+    r, w = os.pipe()
+    stream = events.open_events(fd=w)
+    with pytest.raises(OSError):
+        os.fstat(w)                                        # handed over: closed
+    stream.close()
+    os.close(r)
+
+
+def test_the_template_kept_in_out_does_not_depend_on_where_it_was_read(job_inputs, tmp_path,
+                                                                       capsys):
+    """OUT/uv_template.npz is the template without the path it was read from: the same job
+    from a copy of the template elsewhere writes the same bytes."""
+    import shutil
+    other = tmp_path / "elsewhere" / "my_template.npz"
+    other.parent.mkdir()
+    shutil.copy(job_inputs["template"], other)
+    outs = []
+    for k, path in enumerate((job_inputs["template"], other)):
+        out = tmp_path / f"out{k}"
+        args = job_args(job_inputs, out, "--workers", "0", "--limit", 10)
+        args[args.index("--template") + 1] = path
+        assert run_main(capsys, *args)[0] == 0
+        outs.append((out / "uv_template.npz").read_bytes())
+    assert outs[0] == outs[1]
