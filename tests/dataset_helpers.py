@@ -16,6 +16,14 @@ def run_job(*args, timeout=300, env=None):
                           text=True, cwd=ROOT, timeout=timeout, env=env)
 
 
+def run_main(capsys, *args):
+    """The job's command line in this process: (exit status, stderr lines)."""
+    from densebody_addon.job import cli
+    capsys.readouterr()
+    code = cli.main(["bake_dataset.py", *map(str, args)])
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
 def job_args(inputs, out, *extra):
     return ["--annot", inputs["annot"], "--smpl", inputs["model"], "--template",
             inputs["template"], "--out", out, "--format", "npy", "--size", "64", "--quiet",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import os
+import struct
 
 import bpy
 import numpy as np
@@ -70,7 +71,6 @@ def _exr_complete(fh, size: int) -> bool:
     """Whether a scan-line OpenEXR file of ``size`` bytes holds all its chunks: the header's
     dataWindow and compression give the chunk count; the offset table's last chunk must end
     at the file's end (a truncated file ends inside one)."""
-    import struct
     head = fh.read(min(size, 1 << 16))
     if head[:4] != b"\x76\x2f\x31\x01":
         return False
@@ -125,9 +125,7 @@ def _written_whole(path) -> bool:
                 return False
             fh.seek(size - len(tail))
             return fh.read() == tail
-    except (OSError, ValueError, IndexError, EOFError):
-        return False
-    except Exception:       # struct.error from a header cut short
+    except (OSError, ValueError, IndexError, struct.error):   # a header cut short
         return False
 
 

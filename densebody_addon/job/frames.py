@@ -335,7 +335,7 @@ def process_chunk(model, template, options: JobOptions, rows: dict, first_row: i
             keep = keep[written]
             gt2d, crops, offset, map_scale, rot, scale, trans, centre, reflected, verts, lsp = (
                 a[written] if a is not None else None
-                for a in (gt2d, crops, offset, map_scale, np.asarray(rot), scale, trans,
+                for a in (gt2d, crops, offset, map_scale, rot, scale, trans,
                           centre, reflected, verts, lsp))
         part["gt2d"][keep] = gt2d
         part["crop"][keep] = crops

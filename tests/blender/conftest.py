@@ -64,3 +64,13 @@ def permuted_body(body, seed=0):
                                polygons=[new_id[p] for p in body.polygons],
                                weights=body.weights[perm], shapedirs=body.shapedirs[perm],
                                posedirs=body.posedirs[perm])
+
+
+@pytest.fixture
+def addon():
+    """The add-on registered for one test, unregistered after it."""
+    import densebody_addon
+    densebody_addon.register()
+    yield
+    densebody_addon.unregister()
+

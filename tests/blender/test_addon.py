@@ -17,13 +17,6 @@ from .conftest import BLENDER, ROOT, blender_env
 SIZE = 64
 
 
-@pytest.fixture
-def addon():
-    densebody_addon.register()
-    yield
-    densebody_addon.unregister()
-
-
 @pytest.fixture(scope="module")
 def files(small_body, tmp_path_factory):
     d = tmp_path_factory.mktemp("addon")

@@ -162,13 +162,11 @@ def test_a_full_disk_under_blenders_image_save_ends_in_one_line_and_resumes(
     """Blender's image save on a full disk raises nothing and leaves a truncated file (or a
     RuntimeError without the errno): blender/images.blender_save checks the file whole, so
     the job stops in one line naming the map, exit 1, and the resumed job is the clean one."""
-    from densebody_addon.job import cli
     from tests.core.test_full_disk import full_disk_then_resume
+    from tests.dataset_helpers import run_main
 
     def run(args):
-        capsys.readouterr()
-        code = cli.main(["bake_dataset.py", *args])
-        return code, capsys.readouterr().err.strip().splitlines()
+        return run_main(capsys, *args)
 
     def args_of(out):
         args = [str(a) for a in job_args(job_inputs, out, "--workers", "0", "--limit", 200)]

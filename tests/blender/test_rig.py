@@ -14,13 +14,6 @@ from densebody_addon.core.smpl import JOINT_NAMES
 TOL = 1e-5          # metres
 
 
-@pytest.fixture
-def addon():
-    densebody_addon.register()
-    yield
-    densebody_addon.unregister()
-
-
 @pytest.fixture(scope="module")
 def model_file(small_model, tmp_path_factory):
     path = tmp_path_factory.mktemp("rig") / "model.npz"

@@ -18,7 +18,7 @@ from densebody_addon.job import cli, events, folder, frames, inputs, options as 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
 
-from tests.dataset_helpers import NAN_ROWS, job_args, tree_digest  # noqa: E402
+from tests.dataset_helpers import NAN_ROWS, job_args, run_main, tree_digest  # noqa: E402
 
 HEIGHT, WIDTH = 1000, 1400          # the synthetic frames are 1000 x 1000: widened by 400 px
 
@@ -46,12 +46,6 @@ def _write(tmp_path, data, name="annot.h5"):
     path = tmp_path / name
     annot.write_annot(path, data)
     return path
-
-
-def run_main(capsys, *args):
-    capsys.readouterr()
-    code = cli.main(["bake_dataset.py", *map(str, args)])
-    return code, capsys.readouterr().err.strip().splitlines()
 
 
 def _args(job_inputs, annot_path, out, *extra):

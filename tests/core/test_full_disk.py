@@ -3,14 +3,9 @@ one): the job stops with one line naming a file and "No space left on device", e
 no half-written file in place, and once space is freed the same command ends with the bytes
 of a run that never met a full disk. The formats written without Blender; PNG 16-bit and
 OpenEXR (Blender's image save) are in tests/blender/test_job_faults.py."""
-import os
-import subprocess
-import sys
-
 import pytest
 
-from densebody_addon.job import cli
-from tests.dataset_helpers import (ROOT, SCRIPT, folder_kilobytes, job_args, small_disk,
+from tests.dataset_helpers import (folder_kilobytes, job_args, run_job, run_main, small_disk,
                                    tree_digest)
 
 pytest.importorskip("h5py")
@@ -22,15 +17,8 @@ def _args(job_inputs, out, fmt, *extra):
     return [str(a) for a in args]
 
 
-def _run_in_process(capsys, args):
-    capsys.readouterr()
-    code = cli.main(["bake_dataset.py", *args])
-    return code, capsys.readouterr().err.strip().splitlines()
-
-
 def _run_command(args):
-    done = subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True,
-                          cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT), timeout=300)
+    done = run_job(*args)
     return done.returncode, done.stderr.strip().splitlines()
 
 
@@ -55,7 +43,7 @@ def test_a_full_disk_ends_in_one_line_and_the_resumed_job_is_the_clean_one(
         pytest.importorskip("fpng")
     code, lines, again, digest, clean = full_disk_then_resume(
         tmp_path, lambda out: _args(job_inputs, out, fmt, "--workers", "0"),
-        lambda args: _run_in_process(capsys, args))
+        lambda args: run_main(capsys, *args))
     assert code == 1, lines
     assert len(lines) == 1 and "No space left on device" in lines[0], lines
     assert "Traceback" not in lines[0]

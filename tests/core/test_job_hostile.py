@@ -13,19 +13,12 @@ import numpy as np
 import pytest
 
 from densebody_addon.core import annot, dataset
-from densebody_addon.job import cli, folder, frames, lock as lock_mod, options as job_options
+from densebody_addon.job import folder, frames, lock as lock_mod, options as job_options
 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
 
-from tests.dataset_helpers import NAN_ROWS, job_args, run_job, tree_digest  # noqa: E402
-
-
-def run_main(capsys, *args):
-    """The job's command line in this process: (exit status, stderr lines)."""
-    capsys.readouterr()
-    code = cli.main(["bake_dataset.py", *map(str, args)])
-    return code, capsys.readouterr().err.strip().splitlines()
+from tests.dataset_helpers import NAN_ROWS, job_args, run_job, run_main, tree_digest  # noqa: E402,F401
 
 
 def _data(job_inputs, n=None):
