@@ -13,7 +13,7 @@ import os
 import signal
 import sys
 
-from .options import JobError, JobOptions, parse_shard
+from .options import JobError, JobFailed, JobOptions, parse_shard
 
 __all__ = ["main", "exit_process", "parser", "request_from_args", "EXIT_BAD_INPUT", "EXIT_FAILED",
            "EXIT_INTERRUPTED"]
@@ -189,8 +189,9 @@ def _run(argv) -> int:
 
 
 def ending(exc: BaseException):
-    """(exit status, the one line) for an exception that ends the job."""
-    from .runner import JobFailed
+    """(exit status, the one line) for an exception that ends the job. It imports nothing:
+    the exception may be a Ctrl-C that broke off an import, and what that import left half
+    made fails when imported again (NumPy's C core: "cannot load module more than once")."""
     if isinstance(exc, JobError):
         return EXIT_BAD_INPUT, str(exc)
     if isinstance(exc, JobFailed):
@@ -217,14 +218,16 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN if "--worker" in argv
                   else signal.default_int_handler)
     try:
+        # the job's own modules, NumPy among them, imported while the entry point still holds
+        # Ctrl-C back: the ending's code needs them whole
+        from . import events, runner  # noqa: F401
         signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])   # a held Ctrl-C: here
         return _run(argv)
     except SystemExit:
         raise                      # argparse's usage errors: its own line and status 2
     except BaseException as exc:
         status, line = ending(exc)
-        if status == EXIT_FAILED and not isinstance(exc, (OSError,)) \
-                and type(exc).__name__ != "JobFailed":
+        if status == EXIT_FAILED and not isinstance(exc, (OSError, JobFailed)):
             import traceback
             traceback.print_exc()  # a bug, or a failure no check foresaw
         print(line if status == EXIT_INTERRUPTED else f"error: {line}", file=sys.stderr)

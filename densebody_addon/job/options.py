@@ -32,6 +32,10 @@ class JobError(ValueError):
     """Bad input, options or job folder; the message names the file, key or option."""
 
 
+class JobFailed(RuntimeError):
+    """The work stopped before the end (a worker died, the lock was taken over)."""
+
+
 @dataclass
 class JobOptions:
     size: int = 256

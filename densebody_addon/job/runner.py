@@ -15,15 +15,11 @@ from dataclasses import dataclass, field
 from . import folder
 from .events import Reporter
 from .lock import JobLock
-from .options import JobError, JobOptions, chunks_of, shard_of
+from .options import JobError, JobFailed, JobOptions, chunks_of, shard_of
 
 __all__ = ["JobRequest", "JobFailed", "run", "merge_job", "work", "worker_main"]
 
 LOG_NAME = "bake_dataset.log"
-
-
-class JobFailed(RuntimeError):
-    """The work stopped before the end (a worker died, the lock was taken over)."""
 
 
 @dataclass

@@ -403,7 +403,7 @@ def test_a_requeued_task_on_another_node_resumes(job_inputs, tmp_path):
     on node B (this machine) resumes once A's lease is over, to the bytes of a clean run, and
     B's start leaves alone the temporaries of a live shard A runs."""
     big = tmp_path / "big.h5"            # long enough that node A is still working when killed
-    annot.write_annot(big, _tiled(job_inputs, 3000))
+    annot.write_annot(big, _tiled(job_inputs, 6000))
     inputs = dict(job_inputs, annot=big)
     out = tmp_path / "out"
     args = job_args(inputs, out, "--workers", "1", "--shard", "0/2")
@@ -416,11 +416,11 @@ def test_a_requeued_task_on_another_node_resumes(job_inputs, tmp_path):
          + " ".join(f"'{a}'" for a in args)], env=env, start_new_session=True,
         stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while not (out / ".lock-0-of-2").exists() and time.time() < deadline:
-        time.sleep(0.02)
-    time.sleep(0.5)
-    os.killpg(node_a.pid, 9)
-    node_a.wait()
+    while not (out / ".lock-0-of-2").exists() or not any((out / "parts").glob("*")):
+        assert time.time() < deadline and node_a.poll() is None, node_a.stderr.read()
+        time.sleep(0.01)
+    os.killpg(node_a.pid, 9)                        # at its first chunk, mid-shard
+    assert node_a.wait() == -9
     holder = json.loads((out / ".lock-0-of-2").read_text())
     assert holder["host"] == "nodeA"
     res = run_job(*args)
