@@ -64,19 +64,9 @@ def core_name() -> str | None:
 
 
 def worker_environment(environ=None) -> dict:
-    """Environment of a worker process: one BLAS thread (one worker per core), and on a CPU
-    whose AVX-512 NumPy 1.26's OpenBLAS does not detect, its SkylakeX kernels (2x faster,
-    BENCHMARKS.md)."""
+    """Environment of a worker process: one BLAS thread (one worker per core). The kernel
+    family stays the parent's (``OPENBLAS_CORETYPE`` as the user set it or not): another
+    kernel rounds otherwise, and a worker's maps must have the bytes its parent's would."""
     import os
     base = os.environ if environ is None else environ
-    env = dict(base, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    if "OPENBLAS_CORETYPE" in base:
-        return env
-    try:
-        with open("/proc/cpuinfo") as fh:
-            avx512 = " avx512f " in fh.read(200000)
-    except OSError:
-        avx512 = False
-    if avx512 and core_name() not in (None, "SkylakeX", "Cooperlake", "SapphireRapids"):
-        env["OPENBLAS_CORETYPE"] = "SkylakeX"
-    return env
+    return dict(base, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")

@@ -155,6 +155,7 @@ def work(out, options, model, template, annot, chunks, tmp=None, stop=None,
     """Process ``chunks`` in this process; returns the frames written. ``stop()``, checked
     between chunks, ends the work early (orphaned worker, lost lock). ``frame_maps``: the
     FrameMaps made already (a forked worker's, its parent's)."""
+    from ..core.blas import get_threads, set_threads
     from .frames import process_chunk
     from .writers import cycles_baker, frame_cropper, map_writer
     from .writers import frame_maps as make_frame_maps
@@ -163,6 +164,11 @@ def work(out, options, model, template, annot, chunks, tmp=None, stop=None,
     bake = cycles_baker(options, template)
     crop = frame_cropper(options, out, tmp)
     done = 0
+    # one BLAS thread wherever frames are computed: a product split over two threads rounds
+    # otherwise than one on one, and a map's bytes must not depend on --workers or on the
+    # cores of the node that resumes the job
+    threads = get_threads()
+    set_threads(1)
     try:
         for c, a, b in chunks:
             if stop is not None and stop():
@@ -177,6 +183,8 @@ def work(out, options, model, template, annot, chunks, tmp=None, stop=None,
             folder.write_chunk(out, c, part, meshes, joints, tmp)
             done += int(part["kept"].sum())
     finally:
+        if threads:
+            set_threads(threads)
         writer.close()
     return done
 
@@ -262,8 +270,6 @@ class _ForkContext:
             if os.getppid() != self.parent:                    # gone before the line above
                 return 1
             from ..core import annot as annot_mod
-            from ..core.blas import set_threads
-            set_threads(1)
             mine = [c for c in self.chunks[index::count] if c[0] in self.pending]
             with annot_mod.open_annot(self.annot_path) as annot:
                 work(self.out, self.options, self.model, self.template, annot, mine, self.tmp,

@@ -46,18 +46,25 @@ def test_ctrl_c_at_any_early_moment_stops_the_job_cleanly(job_inputs, tmp_path):
     command again then ends with the bytes of an uninterrupted run."""
     from densebody_addon.core import annot
     from tests.core.test_job_hostile import _tiled
-    annot.write_annot(tmp_path / "big.h5", _tiled(job_inputs, 3000))   # still working at 1.2 s
+    annot.write_annot(tmp_path / "big.h5", _tiled(job_inputs, 6000))
     job_inputs = dict(job_inputs, annot=tmp_path / "big.h5")
     clean = tmp_path / "clean"
     assert run_job(*_png_args(job_inputs, clean)).returncode == 0
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=ROOT)
-    for delay in (0.0, 0.2, 0.6, 1.2):   # from the script's first line on
+    # from the script's first line on: fixed delays, then the moments its first map and its
+    # first chunk's record appear (whatever the machine's speed)
+    for delay in (0.0, 0.2, 0.6, "maps/**/*.png", "parts/*.npy"):
         proc = subprocess.Popen([sys.executable, SCRIPT, *map(str, _png_args(job_inputs, out))],
                                 stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
                                 cwd=ROOT, env=env, start_new_session=True)
         _wait_until_sigint_is_held(proc.pid)   # the script's first line ran (Python's start-up
-        time.sleep(delay)                      # before it is out of any script's reach)
+        if isinstance(delay, float):           # before it is out of any script's reach)
+            time.sleep(delay)
+        else:
+            before = set(out.glob(delay))
+            while proc.poll() is None and not set(out.glob(delay)) - before:
+                time.sleep(0.002)
         os.killpg(proc.pid, signal.SIGINT)
         _, err = proc.communicate(timeout=120)
         assert proc.returncode == 130, (delay, proc.returncode, err[-2000:])

@@ -353,6 +353,28 @@ def test_a_run_sweeps_only_its_own_shards_temporaries(job_inputs, tmp_path):
     assert (out / "maps" / ".x.999999.part.npy").exists()
 
 
+@pytest.mark.parametrize("fmt", ["npy", "h5"])
+def test_the_maps_do_not_depend_on_the_blas_threads_or_the_workers(job_inputs, tmp_path, fmt):
+    """The same job in this process with two BLAS threads, with one, and in two forked
+    workers: the same bytes. A product split over two threads rounds differently from one
+    over one, so a run resumed with another --workers (or on a node with more cores) wrote
+    maps that differ from the first run's in their last bits."""
+    digests = {}
+    for label, workers, threads in (("in-process, 2 threads", "0", "2"),
+                                    ("in-process, 1 thread", "0", "1"),
+                                    ("2 workers", "2", "2")):
+        out = tmp_path / label.replace(" ", "_").replace(",", "")
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        args = job_args(job_inputs, out, "--workers", workers, "--mesh")
+        args[args.index("--format") + 1] = fmt
+        res = run_job(*args, env=env)
+        assert res.returncode == 0, res.stderr
+        digests[label] = tree_digest(out)
+    first = next(iter(digests.values()))
+    for label, digest in digests.items():
+        assert digest == first, label
+
+
 def test_a_late_worker_skips_no_chunk(job_inputs, tmp_path):
     """Workers share the chunks by striding over the shard's whole list: worker 1 of 2 done
     before worker 0 even starts (a slow Blender start), and still every chunk gets done."""
