@@ -664,7 +664,8 @@ def dataset_section(body):
              f"{os.cpu_count()} other work took cores from the job). Machine speed: LBS at "
              f"batch 64 ran at {speed_start:,.0f} bodies/s before the runs and {speed_end:,.0f} "
              f"after, against {LBS_NOMINAL:,} in the LBS table of 2026-12-14 (bpy venv): this "
-             f"run went {slow:.1f}x slower than that machine.", "",
+             + (f"run went {slow:.1f}x slower than that machine." if slow >= 1 else
+                f"machine ran {1 / slow:.1f}x faster than that one."), "",
              "| format | rows | whole command | rows/s (whole) | rows/s (steady) | x npy (steady) "
              "| CPU ms a row (steady) | bytes a map | Human3.6M (312,188 rows) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
