@@ -19,6 +19,8 @@ $(VENV)/.ready: pyproject.toml Makefile
 	@# PNG through Blender (job/png.py). OpenCV and Pillow: the tests read the maps with them.
 	$(PY) -m pip install -q "numpy<2" "fpng==0.1.0" || echo "note: fpng not installed; png8 maps go through Blender's image save"
 	$(PY) -m pip install -q "numpy<2" "opencv-python-headless<4.12" pillow || echo "note: OpenCV / Pillow not installed; their PNG read-back tests are skipped"
+	@# a case-insensitive file system for the tests (FUSE; needs libfuse2 and /dev/fuse)
+	$(PY) -m pip install -q "fusepy==3.0.1" || echo "note: fusepy not installed; the case-insensitive disk tests are skipped"
 	touch $@
 
 $(VENV_NP2)/.ready: pyproject.toml Makefile
@@ -26,6 +28,7 @@ $(VENV_NP2)/.ready: pyproject.toml Makefile
 	$(PY_NP2) -m pip install -q --upgrade pip
 	$(PY_NP2) -m pip install -q "numpy>=2" scipy h5py pytest
 	$(PY_NP2) -m pip install -q "numpy>=2" "fpng==0.1.0" || echo "note: fpng not installed; png8 needs Blender here"
+	$(PY_NP2) -m pip install -q "fusepy==3.0.1" || echo "note: fusepy not installed; the case-insensitive disk tests are skipped"
 	touch $@
 
 demo: $(VENV)/.ready

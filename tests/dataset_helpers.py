@@ -2,8 +2,10 @@
 import contextlib
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
+import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "blender_scripts", "bake_dataset.py")
@@ -63,6 +65,40 @@ def small_disk(folder, kilobytes: int):
         yield grow
     finally:
         subprocess.run(["umount", "-l", str(folder)], capture_output=True)
+
+
+@contextlib.contextmanager
+def case_insensitive_disk(folder):
+    """A case-insensitive file system (tests/casefold_fs.py, FUSE) mounted on ``folder``
+    (made), over a backing folder beside it. Skips the test where FUSE cannot mount here
+    (no fusepy or libfuse, no /dev/fuse, a container that refuses)."""
+    import pytest
+    try:
+        import fuse  # noqa: F401
+    except (ImportError, OSError, EnvironmentError) as exc:
+        pytest.skip(f"no FUSE for Python here ({exc})")
+    if not os.path.exists("/dev/fuse") or shutil.which("fusermount") is None:
+        pytest.skip("no /dev/fuse or fusermount here")
+    folder = os.fspath(folder)
+    backing = folder + ".backing"
+    os.makedirs(folder, exist_ok=True)
+    os.makedirs(backing, exist_ok=True)
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "tests", "casefold_fs.py"),
+                             backing, folder], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 20
+    while not os.path.ismount(folder):
+        if proc.poll() is not None or time.time() > deadline:
+            proc.kill()
+            pytest.skip(f"FUSE did not mount here ({proc.stderr.read().strip()[-300:]})")
+        time.sleep(0.02)
+    try:
+        yield folder
+    finally:
+        subprocess.run(["fusermount", "-u", "-z", folder], capture_output=True)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 def folder_kilobytes(out) -> int:

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 __all__ = ["JobError", "JobOptions", "JOB_FORMAT", "FORMAT_EXT", "CHUNK", "chunks_of",
            "shard_of", "parse_shard", "map_name", "image_name", "normalise_name",
-           "washed_folder", "uv_map_folder",
+           "washed_folder", "uv_map_folder", "case_insensitive",
            "NameChecker"]
 
 CHUNK = 64            # rows per chunk: one LBS batch, one part file, the unit of resume
@@ -207,15 +207,64 @@ def image_name(imagename: str, options: JobOptions = None) -> str:
                           normalise_name(imagename))
 
 
+def case_insensitive(folder) -> bool:
+    """Whether the file system where ``folder`` is (or, not made yet, would be: its nearest
+    existing ancestor) takes two names that differ only in case for one file, as macOS' and
+    Windows' defaults, FAT and exFAT drives and ext4 casefold folders do: an existing name
+    there looked up with its case swapped. Where no name tells (an empty drive), a file of
+    its own is made there for the test and removed; where that cannot be made either, False
+    (POSIX's rule: the job's own writes then fail with their own message)."""
+    d = os.path.abspath(folder)
+    while not os.path.isdir(d):
+        if os.path.dirname(d) == d:
+            return False
+        d = os.path.dirname(d)
+    try:
+        with os.scandir(d) as entries:
+            names = [e.name for _, e in zip(range(64), entries)]
+    except OSError:
+        names = []
+    tries = [(d, name) for name in names]
+    if not os.path.ismount(d):           # its own name, in its parent: the same file system
+        tries.append((os.path.dirname(d), os.path.basename(d)))
+    listed = set(names)
+    for where, name in tries:
+        swapped = name.swapcase()
+        # ASCII letters only: every case-insensitive file system folds those alike
+        if not name.isascii() or swapped == name or (where == d and swapped in listed):
+            continue
+        try:
+            one = os.stat(os.path.join(where, name), follow_symlinks=False)
+            other = os.stat(os.path.join(where, swapped), follow_symlinks=False)
+        except FileNotFoundError:
+            return False
+        except OSError:
+            continue
+        return (one.st_dev, one.st_ino) == (other.st_dev, other.st_ino)
+    probe = os.path.join(d, f".densebody-case-probe-{os.getpid()}-{os.urandom(4).hex()}")
+    try:
+        os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+    except OSError:
+        return False
+    try:
+        return os.path.lexists(os.path.join(d, os.path.basename(probe).upper()))
+    finally:
+        os.remove(probe)
+
+
 class NameChecker:
     """Image names checked one by one before any work: each must be usable as a file name
     under OUT (no NUL, components and paths within the file system's limits, not a folder
-    of another name's file) and give a map (and crop) no other row's name gives."""
+    of another name's file) and give a map (and crop) no other row's name gives: on a file
+    system that does not tell case apart (:func:`case_insensitive`), ``a.jpg`` and ``A.jpg``
+    would write one file, the second row's map over the first's."""
 
-    def __init__(self, out: str, options: JobOptions, source: str):
+    def __init__(self, out: str, options: JobOptions, source: str, fold_case: bool = None):
         self.out, self.options, self.source = os.path.abspath(out), options, source
-        self.files = {}         # relative path written -> row
-        self.folders = {}       # folder a written path needs -> row
+        self.fold_case = case_insensitive(self.out) if fold_case is None else bool(fold_case)
+        self.files = {}         # relative path written (case-folded where case is not told) -> row
+        self.folders = {}       # folder a written path needs (the same) -> row
+        self.spelled = {}       # case folded: a folded path -> the path as its row spelled it
 
     def _fail(self, row, name, what):
         raise JobError(f"{self.source}: key 'imagename': row {row} {name!r}: {what}")
@@ -245,17 +294,27 @@ class NameChecker:
                                "temporary names)")
             if len(os.path.join(self.out, rel).encode("utf-8")) > PATH_MAX - 64:
                 self._fail(row, name, f"a path over {PATH_MAX - 64} bytes under {self.out}")
-            if rel in self.files:
+            key = rel.casefold() if self.fold_case else rel
+            if key in self.files:
+                if self.spelled.get(key, rel) != rel:
+                    raise JobError(
+                        f"{self.source}: key 'imagename': expected names that differ in more "
+                        f"than case, found {self.spelled[key]!r} (row {self.files[key]}) and "
+                        f"{rel!r} (row {row}): {self.out}'s file system does not tell them "
+                        "apart, so one map would overwrite the other (write OUT on a "
+                        "case-sensitive file system, or rename the images)")
                 raise JobError(f"{self.source}: key 'imagename': expected unique names, found "
-                               f"{name!r} in rows {self.files[rel]} and {row} (both write {rel}; "
+                               f"{name!r} in rows {self.files[key]} and {row} (both write {rel}; "
                                "names are compared as paths, with the format's extension)")
-            if rel in self.folders:
-                self._fail(row, name, f"writes {rel}, a folder row {self.folders[rel]} needs")
-            parent = posixpath.dirname(rel)
+            if key in self.folders:
+                self._fail(row, name, f"writes {rel}, a folder row {self.folders[key]} needs")
+            parent = posixpath.dirname(key)
             while parent:
                 if parent in self.files:
                     self._fail(row, name, f"needs the folder {parent}, a file row "
                                f"{self.files[parent]} writes")
                 self.folders.setdefault(parent, row)
                 parent = posixpath.dirname(parent)
-            self.files[rel] = row
+            self.files[key] = row
+            if self.fold_case:
+                self.spelled[key] = rel

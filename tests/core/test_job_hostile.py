@@ -62,6 +62,38 @@ def test_names_that_write_one_file_are_refused(job_inputs, tmp_path, capsys, a, 
     assert "maps/x.npy" in line or "maps/d/x.npy" in line
 
 
+def test_names_differing_only_in_case_on_a_case_insensitive_disk(job_inputs, tmp_path,
+                                                                 capsys):
+    """OUT on a file system that does not tell case apart (a FAT drive, macOS' and Windows'
+    defaults; here a FUSE one): rows 3 'S1/a.jpg' and 11 'S1/A.jpg' would write one map,
+    the second over the first, so the job refuses them before any work, naming both; names
+    whose folders differ only in case share the folder and run to the end; on this
+    machine's own case-sensitive disk the two names are two maps."""
+    from tests.dataset_helpers import case_insensitive_disk
+    data = _data(job_inputs, 20)
+    data["imagename"][3], data["imagename"][11] = "S1/a.jpg", "S1/A.jpg"
+    clashing = _annot(tmp_path, data, "clash.h5")
+    data["imagename"][11] = "s1/b.jpg"
+    folding = _annot(tmp_path, data, "fold.h5")
+    here = tmp_path / "here"
+    assert run_main(capsys, *_args(job_inputs, clashing, here))[0] == 0
+    assert {p.name for p in (here / "maps" / "S1").iterdir()} == {"a.npy", "A.npy"}
+    assert not job_options.case_insensitive(here)
+    with case_insensitive_disk(tmp_path / "drive") as drive:
+        assert job_options.case_insensitive(drive)          # empty: by a file of its own
+        assert os.listdir(drive) == []                     # ... removed again
+        out = os.path.join(drive, "Out", "job")
+        line = _refused(capsys, _args(job_inputs, clashing, out), out, "key 'imagename'",
+                        "differ in more than case", "'maps/S1/a.npy' (row 3)",
+                        "'maps/S1/A.npy' (row 11)", "does not tell them apart")
+        assert out in line
+        code, lines = run_main(capsys, *_args(job_inputs, folding, out))
+        assert code == 0, lines
+        names = sorted(os.listdir(os.path.join(out, "maps", "s1")))
+        assert names == ["a.npy", "b.npy"]
+        assert job_options.case_insensitive(out)            # by the names now in it
+
+
 @pytest.mark.parametrize("name,words", [
     ("a\x00b.jpg", ["NUL"]),
     ("x" * 300 + ".jpg", ["path component"]),
