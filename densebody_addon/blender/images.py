@@ -336,7 +336,50 @@ class MapWriter:
 
 
 class UnreadableImage(ValueError):
-    """An image file Blender cannot decode (its loader returns an empty image, no error)."""
+    """An image file Blender cannot decode (its loader returns an empty image, no error), or
+    one cut short (its loader decodes what is there and leaves the rest grey)."""
+
+
+def _cut_short(path) -> str:
+    """Why the PNG or JPEG file at ``path`` ends before its image does ("" if it does not,
+    or is neither): a copy or a download broken off, a disk that filled while frames were
+    extracted. Walked by its own structure, so data after the image's end (some cameras'
+    trailers) is no matter: PNG's chunks up to IEND; JPEG's segments up to the first scan,
+    then its end-of-image marker (0xFF 0xD9 cannot occur in a scan's coded data: a 0xFF
+    there is followed by 0x00 or a restart marker)."""
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        head = fh.read(8)
+        if head == b"\x89PNG\r\n\x1a\n":
+            at = 8
+            while at + 8 <= size:
+                fh.seek(at)
+                length, kind = struct.unpack(">I4s", fh.read(8))
+                if kind == b"IEND":
+                    return ""
+                at += 12 + length
+            return "cut short: no IEND chunk (a PNG file's end)"
+        if head[:2] != b"\xff\xd8":
+            return ""
+        data = head + fh.read()
+    at = 2
+    while at + 4 <= len(data):
+        if data[at] != 0xFF:
+            return f"not a JPEG file's structure at byte {at}"
+        marker = data[at + 1]
+        if marker == 0xFF:                         # fill byte before a marker
+            at += 1
+        elif marker == 0xD9:
+            return ""
+        elif 0xD0 <= marker <= 0xD7 or marker == 0x01:
+            at += 2
+        elif marker == 0xDA:                       # the first scan: its coded data follow
+            start = at + 2 + int.from_bytes(data[at + 2:at + 4], "big")
+            return "" if data.find(b"\xff\xd9", start) >= 0 else \
+                "cut short: no end-of-image marker (a JPEG file's end)"
+        else:
+            at += 2 + int.from_bytes(data[at + 2:at + 4], "big")
+    return "cut short: no end-of-image marker (a JPEG file's end)"
 
 
 def crop_frame(src, dst, left: int, top: int, side: int, size: int, tmp_dir=None) -> None:
@@ -344,9 +387,16 @@ def crop_frame(src, dst, left: int, top: int, side: int, size: int, tmp_dir=None
     (``left``, ``top``) (black where it leaves the frame), resized by Blender to ``size`` and
     saved to ``dst`` in the format its extension names (JPEG or PNG), through a temporary name.
     Pixel values are copied as stored (no colour conversion). A file that does not decode is
-    an :class:`UnreadableImage` (Blender would give a black crop of it)."""
+    an :class:`UnreadableImage` (Blender would give a black crop of it), as is a PNG or JPEG
+    cut short (a crop grey where the file ended)."""
     from ..core.files import temporary_name
     src, dst = os.fspath(src), os.fspath(dst)
+    try:
+        why = _cut_short(src)
+    except OSError as exc:
+        raise UnreadableImage(f"{src}: {exc.strerror or exc}") from None
+    if why:
+        raise UnreadableImage(f"{src}: {why}")
     try:
         img = bpy.data.images.load(src, check_existing=False)
     except RuntimeError as exc:

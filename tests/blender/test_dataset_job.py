@@ -210,6 +210,44 @@ def test_the_demo_writes_the_same_bytes_twice(tmp_path):
     assert "inputs/basicModel_m_lbs_10_207_0_v1.0.2.fbx" in digests[0]
 
 
+@pytest.mark.parametrize("ext", [".jpg", ".png"])
+def test_a_frame_cut_short_skips_its_row(job_inputs, small_model, tmp_path, ext):
+    """--images with one frame file cut short at 60% of its bytes (a copy broken off):
+    Blender's loader decodes what is there and fills the rest, so its crop would be part
+    grey; the row is skipped with its reason instead. The other frames, a JPEG with bytes
+    after its end-of-image marker and a PNG with bytes after IEND among them, are whole and
+    kept. Frames written by OpenCV, the way a dataset's frames are extracted."""
+    cv2 = pytest.importorskip("cv2")
+    from densebody_addon.core import annot, synthetic
+    from densebody_addon.job import frames as frames_mod
+    data = synthetic.make_annot(small_model, 6, seed=12)
+    annot.write_annot(tmp_path / "annot.h5", data)
+    folder = tmp_path / "frames"
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in data["imagename"]]
+    rng = np.random.default_rng(0)
+    for k, name in enumerate(names):
+        frame = rng.integers(0, 256, (1000, 1000, 3), np.uint8)
+        ok, coded = cv2.imencode(ext, frame)
+        assert ok
+        blob = coded.tobytes()
+        if k == 2:
+            blob = blob[:int(len(blob) * 0.6)]
+        if k == 4:
+            blob += b"\xff\xd8 a camera's trailer \x00" * 4
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(blob)
+    out = tmp_path / "out"
+    args = job_args(dict(job_inputs, annot=tmp_path / "annot.h5"), out, "--format", "png8",
+                    "--images", folder, "--workers", "1")
+    res = run_job(*args)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads((out / "report.json").read_text())
+    skipped = {s["row"]: s["reason"] for s in report.get("skipped_rows", [])}
+    assert skipped == {2: frames_mod.SKIP_REASONS[frames_mod.UNREADABLE_FRAME]}, skipped
+    assert not (out / "images" / names[2]).exists()
+    assert (out / "images" / names[4]).exists()
+
+
 def test_a_frame_that_does_not_decode_skips_its_row_not_the_job(job_inputs, small_model,
                                                                 tmp_path):
     """--images with one frame file that is not an image (Blender's loader gives an empty
