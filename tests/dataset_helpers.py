@@ -32,6 +32,21 @@ def job_args(inputs, out, *extra):
             *extra]
 
 
+def annot_at(folder, data, name="annot.h5"):
+    """``data`` written as annot.h5 (``name``) in ``folder``; its path."""
+    from densebody_addon.core import annot
+    path = folder / name
+    annot.write_annot(path, data)
+    return path
+
+
+def in_process_args(inputs, annot_path, out, *extra):
+    """:func:`job_args` with another annot.h5, the frames in this process (--workers 0)."""
+    args = job_args(inputs, out, "--workers", "0", *extra)
+    args[args.index("--annot") + 1] = annot_path
+    return args
+
+
 def tree_digest(out):
     """sha256 of every file in OUT but the logs, by relative path."""
     digests = {}

@@ -18,7 +18,8 @@ from densebody_addon.job import cli, events, folder, frames, inputs, options as 
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
 
-from tests.dataset_helpers import NAN_ROWS, job_args, run_main, tree_digest  # noqa: E402
+from tests.dataset_helpers import (NAN_ROWS, annot_at, in_process_args, job_args,  # noqa: E402
+                                   run_main, tree_digest)
 
 HEIGHT, WIDTH = 1000, 1400          # the synthetic frames are 1000 x 1000: widened by 400 px
 
@@ -42,23 +43,13 @@ def _wide(job_inputs, n=None, shift_x=200.0):
     return d
 
 
-def _write(tmp_path, data, name="annot.h5"):
-    path = tmp_path / name
-    annot.write_annot(path, data)
-    return path
-
-
-def _args(job_inputs, annot_path, out, *extra):
-    args = job_args(job_inputs, out, "--workers", "0", *extra)
-    args[args.index("--annot") + 1] = annot_path
-    return args
 
 
 # ---- annot.h5 (core/annot.py) -------------------------------------------------------------
 def test_gt2d_y_is_flipped_with_the_frames_height_not_its_width(job_inputs, tmp_path):
     """DenseBody: ``gt2d[:, 1] = height - gt2d[:, 1]`` (y up from the frame's bottom)."""
     data = _wide(job_inputs, 10)
-    with annot.open_annot(_write(tmp_path, data)) as a:
+    with annot.open_annot(annot_at(tmp_path, data)) as a:
         rows = a.rows(0, 10)
     raw = data["gt2d"].reshape(10, 14, 3)
     np.testing.assert_array_equal(rows["gt2d"][:, :, 0], raw[:, :, 0])
@@ -69,7 +60,7 @@ def test_gt2d_y_is_flipped_with_the_frames_height_not_its_width(job_inputs, tmp_
 def test_densebodys_weidth_spelling_is_the_width(job_inputs, tmp_path):
     data = _wide(job_inputs, 10)
     data["weidth"] = data.pop("width")
-    with annot.open_annot(_write(tmp_path, data)) as a:
+    with annot.open_annot(annot_at(tmp_path, data)) as a:
         rows = a.rows(0, 10)
     assert rows["width"].tolist() == [WIDTH] * 10 and rows["height"].tolist() == [HEIGHT] * 10
     np.testing.assert_array_equal(rows["gt2d"][:, :, 1],
@@ -89,7 +80,7 @@ def test_a_non_finite_value_anywhere_in_a_row_makes_it_invalid(job_inputs, tmp_p
     else:
         arr[3, index] = np.nan
     data[key] = arr
-    with annot.open_annot(_write(tmp_path, data)) as a:
+    with annot.open_annot(annot_at(tmp_path, data)) as a:
         valid = a.rows(0, 8)["valid"]
     assert valid.tolist() == [k != 3 for k in range(8)]
 
@@ -104,7 +95,7 @@ def test_image_names_without_parent_steps_are_kept_as_given(job_inputs, tmp_path
     is DenseBody's form of a relative name: kept as given, its map under OUT."""
     data = _data(job_inputs, 4)
     data["imagename"][2] = name
-    with annot.open_annot(_write(tmp_path, data)) as a:
+    with annot.open_annot(annot_at(tmp_path, data)) as a:
         if ok:
             assert a.names(0, 4)[2] == name
         else:
@@ -176,14 +167,14 @@ def test_fixed_encodings_default_range_is_from_the_frames_larger_side(job_inputs
     of the largest frame (image pixels); bodies at the right of a wide frame stay inside."""
     data = _wide(job_inputs, 64, shift_x=750.0)        # bodies around x = 1250 of 1400
     data["pose"][list(NAN_ROWS[:1])] = 0.0
-    path = _write(tmp_path, data)
+    path = annot_at(tmp_path, data)
     with annot.open_annot(path) as a:
         got = inputs.default_value_range(a, job_options.JobOptions(encoding="fixed"))
         assert got == [-350.0, -350.0, -1050.0, 1750.0, 1750.0, 1050.0]
         assert inputs.default_value_range(a, job_options.JobOptions(
             encoding="fixed", align="none")) == [-1.25] * 3 + [1.25] * 3
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, path, out, "--encoding", "fixed"))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, path, out, "--encoding", "fixed"))
     assert code == 0, lines
     report = json.loads((out / "report.json").read_text())
     assert report["skipped"] == 0 and report["kept"] == 64, report["skipped_rows"][:3]
@@ -733,9 +724,9 @@ def test_mesh_parts_merge_around_chunks_with_no_kept_row(job_inputs, small_model
     data = _data(job_inputs, 64)
     skipped = list(range(0, 16)) + list(range(32, 48))
     _degenerate(data, skipped)
-    path = _write(tmp_path, data)
+    path = annot_at(tmp_path, data)
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, path, out, "--mesh"))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, path, out, "--mesh"))
     assert code == 0, lines
     from densebody_addon.core import dataset
     ds = dataset.load_dataset(out)
@@ -752,7 +743,7 @@ def test_mesh_of_a_job_with_no_kept_row_is_empty(job_inputs, tmp_path, capsys):
     data = _data(job_inputs, 20)
     _degenerate(data, range(20))
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, _write(tmp_path, data), out, "--mesh"))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, annot_at(tmp_path, data), out, "--mesh"))
     assert code == 0, lines
     from densebody_addon.core import dataset
     ds = dataset.load_dataset(out)
@@ -793,7 +784,7 @@ def test_merge_names_what_is_missing_or_wrong_in_the_jobs_record(job_inputs, tmp
     shutil.copy(job_inputs["annot"], annot_path)
     shutil.copy(job_inputs["model"], model)
     out = tmp_path / "out"
-    args = _args(job_inputs, annot_path, out, "--limit", "64")
+    args = in_process_args(job_inputs, annot_path, out, "--limit", "64")
     args[args.index("--smpl") + 1] = model
     assert run_main(capsys, *args)[0] == 0
     for path, words in ((model, "the job's model, job.json key 'smpl'"),

@@ -18,7 +18,8 @@ from densebody_addon.job import folder, frames, lock as lock_mod, options as job
 h5py = pytest.importorskip("h5py")
 pytest.importorskip("scipy")
 
-from tests.dataset_helpers import NAN_ROWS, job_args, run_job, run_main, tree_digest  # noqa: E402,F401
+from tests.dataset_helpers import (NAN_ROWS, annot_at, in_process_args, job_args,  # noqa: E402,F401
+                                   run_job, run_main, tree_digest)
 
 
 def _data(job_inputs, n=None):
@@ -28,16 +29,6 @@ def _data(job_inputs, n=None):
     return d
 
 
-def _annot(tmp_path, data, name="annot.h5"):
-    path = tmp_path / name
-    annot.write_annot(path, data)
-    return path
-
-
-def _args(job_inputs, annot_path, out, *extra):
-    args = job_args(job_inputs, out, "--workers", "0", *extra)
-    args[args.index("--annot") + 1] = annot_path
-    return args
 
 
 def _refused(capsys, args, out, *words):
@@ -57,7 +48,7 @@ def test_names_that_write_one_file_are_refused(job_inputs, tmp_path, capsys, a, 
     data = _data(job_inputs, 20)
     data["imagename"][3], data["imagename"][11] = a, b
     out = tmp_path / "out"
-    line = _refused(capsys, _args(job_inputs, _annot(tmp_path, data), out), out,
+    line = _refused(capsys, in_process_args(job_inputs, annot_at(tmp_path, data), out), out,
                     "key 'imagename'", "expected unique names", "rows 3 and 11")
     assert "maps/x.npy" in line or "maps/d/x.npy" in line
 
@@ -72,22 +63,22 @@ def test_names_differing_only_in_case_on_a_case_insensitive_disk(job_inputs, tmp
     from tests.dataset_helpers import case_insensitive_disk
     data = _data(job_inputs, 20)
     data["imagename"][3], data["imagename"][11] = "S1/a.jpg", "S1/A.jpg"
-    clashing = _annot(tmp_path, data, "clash.h5")
+    clashing = annot_at(tmp_path, data, "clash.h5")
     data["imagename"][11] = "s1/b.jpg"
-    folding = _annot(tmp_path, data, "fold.h5")
+    folding = annot_at(tmp_path, data, "fold.h5")
     here = tmp_path / "here"
-    assert run_main(capsys, *_args(job_inputs, clashing, here))[0] == 0
+    assert run_main(capsys, *in_process_args(job_inputs, clashing, here))[0] == 0
     assert {p.name for p in (here / "maps" / "S1").iterdir()} == {"a.npy", "A.npy"}
     assert not job_options.case_insensitive(here)
     with case_insensitive_disk(tmp_path / "drive") as drive:
         assert job_options.case_insensitive(drive)          # empty: by a file of its own
         assert os.listdir(drive) == []                     # ... removed again
         out = os.path.join(drive, "Out", "job")
-        line = _refused(capsys, _args(job_inputs, clashing, out), out, "key 'imagename'",
+        line = _refused(capsys, in_process_args(job_inputs, clashing, out), out, "key 'imagename'",
                         "differ in more than case", "'maps/S1/a.npy' (row 3)",
                         "'maps/S1/A.npy' (row 11)", "does not tell them apart")
         assert out in line
-        code, lines = run_main(capsys, *_args(job_inputs, folding, out))
+        code, lines = run_main(capsys, *in_process_args(job_inputs, folding, out))
         assert code == 0, lines
         names = sorted(os.listdir(os.path.join(out, "maps", "s1")))
         assert names == ["a.npy", "b.npy"]
@@ -106,7 +97,7 @@ def test_names_the_file_system_refuses_end_before_any_work(job_inputs, tmp_path,
     data = _data(job_inputs, 20)
     data["imagename"][7] = name
     out = tmp_path / "out"
-    _refused(capsys, _args(job_inputs, _annot(tmp_path, data), out), out, "key 'imagename'",
+    _refused(capsys, in_process_args(job_inputs, annot_at(tmp_path, data), out), out, "key 'imagename'",
              "row 7", *words)
 
 
@@ -114,10 +105,10 @@ def test_a_name_that_is_another_names_folder_is_refused(job_inputs, tmp_path, ca
     data = _data(job_inputs, 20)
     data["imagename"][2], data["imagename"][9] = "a.jpg", "a.npy/x.jpg"
     out = tmp_path / "out"
-    _refused(capsys, _args(job_inputs, _annot(tmp_path, data), out), out, "row 9",
+    _refused(capsys, in_process_args(job_inputs, annot_at(tmp_path, data), out), out, "row 9",
              "needs the folder maps/a.npy")
     data["imagename"][2], data["imagename"][9] = "a.npy/x.jpg", "a.jpg"
-    _refused(capsys, _args(job_inputs, _annot(tmp_path, data, "b.h5"), out), out, "row 9",
+    _refused(capsys, in_process_args(job_inputs, annot_at(tmp_path, data, "b.h5"), out), out, "row 9",
              "a folder row 2 needs")
 
 
@@ -125,7 +116,7 @@ def test_densebodys_leading_slash_is_relative_and_kept(job_inputs, tmp_path, cap
     data = _data(job_inputs, 20)
     data["imagename"] = ["/" + n for n in data["imagename"]]
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, _annot(tmp_path, data), out))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, annot_at(tmp_path, data), out))
     assert code == 0, lines
     ds = dataset.load_dataset(out)
     kept = [n for k, n in enumerate(data["imagename"]) if k not in NAN_ROWS]
@@ -149,7 +140,7 @@ def test_degenerate_and_wild_rows_are_skipped_with_their_reason(job_inputs, tmp_
     for row, (key, change, _) in bad.items():
         data[key][row] = change(np.array(data[key][row], dtype=float))
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, _annot(tmp_path, data), out))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, annot_at(tmp_path, data), out))
     assert code == 0, lines
     report = json.loads((out / "report.json").read_text())
     got = {s["row"]: s["reason"] for s in report["skipped_rows"]}
@@ -185,7 +176,7 @@ def test_overflow_past_the_range_checks_is_caught_after_conversion(job_inputs, t
     data = _data(job_inputs, 20)
     data["gt2d"][2] = np.array(data["gt2d"][2], float) * 1e300
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, _annot(tmp_path, data), out))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, annot_at(tmp_path, data), out))
     assert code == 0, lines
     report = json.loads((out / "report.json").read_text())
     got = {s["row"]: s["reason"] for s in report["skipped_rows"]}
@@ -197,7 +188,7 @@ def test_every_row_degenerate_gives_an_empty_dataset(job_inputs, tmp_path, capsy
     data = _data(job_inputs, 20)
     data["gt3d"] = data["gt3d"] * 0.0
     out = tmp_path / "out"
-    code, lines = run_main(capsys, *_args(job_inputs, _annot(tmp_path, data), out))
+    code, lines = run_main(capsys, *in_process_args(job_inputs, annot_at(tmp_path, data), out))
     assert code == 0, lines
     report = json.loads((out / "report.json").read_text())
     assert report["kept"] == 0 and report["skipped"] == 20 and report["reflections_fixed"] == 0
@@ -240,8 +231,8 @@ def test_a_fixed_range_too_narrow_skips_and_lists_the_rows(job_inputs, tmp_path,
 # ---- annot.h5 files that cannot be read (D6, D9) ------------------------------------------
 def test_an_empty_annot_is_refused(job_inputs, tmp_path, capsys):
     out = tmp_path / "out"
-    path = _annot(tmp_path, _data(job_inputs, 0))
-    _refused(capsys, _args(job_inputs, path, out), out, str(path), "at least one row")
+    path = annot_at(tmp_path, _data(job_inputs, 0))
+    _refused(capsys, in_process_args(job_inputs, path, out), out, str(path), "at least one row")
 
 
 @pytest.mark.parametrize("kind", ["dangling soft link", "external link", "corrupt"])
@@ -264,7 +255,7 @@ def test_broken_hdf5_structures_are_one_line(job_inputs, tmp_path, capsys, kind)
                 fh["gt3d"] = h5py.ExternalLink(str(tmp_path / "missing.h5"), "/gt3d")
         assert gt3d is not None
     out = tmp_path / "out"
-    _refused(capsys, _args(job_inputs, path, out), out, str(path))
+    _refused(capsys, in_process_args(job_inputs, path, out), out, str(path))
 
 
 # ---- job folders that are not what they claim (D15, D21) ----------------------------------
@@ -284,10 +275,10 @@ def test_a_bad_job_json_is_one_line_for_a_run_and_a_merge(job_inputs, tmp_path, 
 
 def test_merge_refuses_an_annot_edited_after_the_shards(job_inputs, tmp_path, capsys):
     data = _data(job_inputs, 128)
-    path = _annot(tmp_path, data)
+    path = annot_at(tmp_path, data)
     out = tmp_path / "out"
     for k in range(2):
-        code, lines = run_main(capsys, *_args(job_inputs, path, out, "--shard", f"{k}/2"))
+        code, lines = run_main(capsys, *in_process_args(job_inputs, path, out, "--shard", f"{k}/2"))
         assert code == 0, lines
     data["pose"][70] = data["pose"][70] + 0.1
     data["imagename"][70] = "renamed.jpg"
