@@ -29,6 +29,10 @@ LSP_NAMES = ("R_Ankle", "R_Knee", "R_Hip", "L_Hip", "L_Knee", "L_Ankle", "R_Wris
 COCOPLUS_NAMES = LSP_NAMES + ("Nose", "L_Eye", "R_Eye", "L_Ear", "R_Ear")
 NPZ_FORMAT = "densebody-smpl-1"
 _ROW_SUM_TOL = 1e-2
+# the largest magnitude a real model file's arrays hold, with a wide margin: SMPL's rest body
+# lies within 1.5 m of its origin, its directions and regressor weights within +-1
+_VALUE_MAX = {"v_template": 100.0, "shapedirs": 100.0, "posedirs": 100.0,
+              "J_regressor": 100.0, "weights": 100.0, "cocoplus_regressor": 100.0}
 
 
 class ModelFileError(ValueError):
@@ -104,6 +108,13 @@ class _Checker:
             self.fail(key, "a numeric array", f"dtype {arr.dtype}")
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             self.fail(key, "finite values", f"{int(np.sum(~np.isfinite(arr)))} NaN/inf entries")
+        if key in _VALUE_MAX and arr.size:
+            # a body in metres near the origin; far beyond that, float32 (the LBS buffers)
+            # loses the body to rounding or overflows, and no real model file holds it
+            biggest = float(np.max(np.abs(arr)))
+            if biggest > _VALUE_MAX[key]:
+                self.fail(key, f"values within +-{_VALUE_MAX[key]:g} (a body in metres)",
+                          f"{biggest:.4g}")
         return arr
 
     def matrix(self, key, rows, cols, required=True):

@@ -182,14 +182,7 @@ def load_inputs(annot_path, smpl_path, out, options: JobOptions, template_path=N
             model = smpl.load_model(smpl_path)
         except smpl.ModelFileError as exc:
             raise JobError(str(exc)) from None
-        if options.align == "image" or options.mesh:
-            try:
-                model.regressor("lsp")
-            except KeyError:
-                raise JobError(f"{smpl_path}: key 'cocoplus_regressor': expected the LSP joint "
-                               "regressor (as HMR's neutral_smpl_with_cocoplus_reg.pkl has) for "
-                               "--align image / --mesh, found none (use --align none, or HMR's "
-                               "model file)") from None
+        _check_model_for_rows(model, smpl_path, options)
         buffers = _model_buffers(model)
         template, source = _template(template_path, fbx, smpl_path, uv_layer, options, hashes)
         _check_template(template, model, template_path or fbx, smpl_path)
@@ -207,6 +200,29 @@ def load_inputs(annot_path, smpl_path, out, options: JobOptions, template_path=N
                       **source}
     return JobInputs(annot, model, template, options, job_record(options, annot_path, smpl_path),
                      buffers)
+
+
+def _check_model_for_rows(model, smpl_path, options) -> None:
+    """The model can pose annot.h5's rows: SMPL's 24 joints (pose (N, 72)), at least the 10
+    betas of shape (N, 10), and for --align image / --mesh the LSP joints (the first 14 rows
+    of HMR's cocoplus regressor)."""
+    if model.num_joints != 24:
+        raise JobError(f"{smpl_path}: key 'weights': expected SMPL's 24 joints (annot.h5's "
+                       f"pose is (N, 72)), found {model.num_joints}")
+    if model.num_betas < 10:
+        raise JobError(f"{smpl_path}: key 'shapedirs': expected at least 10 shape directions "
+                       f"(annot.h5's shape is (N, 10)), found {model.num_betas}")
+    if options.align == "image" or options.mesh:
+        try:
+            lsp = model.regressor("lsp")
+        except KeyError:
+            raise JobError(f"{smpl_path}: key 'cocoplus_regressor': expected the LSP joint "
+                           "regressor (as HMR's neutral_smpl_with_cocoplus_reg.pkl has) for "
+                           "--align image / --mesh, found none (use --align none, or HMR's "
+                           "model file)") from None
+        if lsp.shape[0] != 14:
+            raise JobError(f"{smpl_path}: key 'cocoplus_regressor': expected at least the 14 "
+                           f"LSP joints' rows (HMR's has 19), found {lsp.shape[0]}")
 
 
 def _check_template(template, model, template_name, model_name) -> None:

@@ -455,6 +455,42 @@ def test_a_requeued_task_on_another_node_resumes(job_inputs, tmp_path):
     assert tree_digest(out) == tree_digest(clean)
 
 
+# ---- a model that cannot pose the rows (found by the session-7 attack) ----------------------
+@pytest.mark.parametrize("what,words", [
+    ("5 betas", ["key 'shapedirs'", "at least 10 shape directions", "found 5"]),
+    ("25 joints", ["key 'weights'", "SMPL's 24 joints", "found 25"]),
+    ("5 cocoplus rows", ["key 'cocoplus_regressor'", "14 LSP joints", "found 5"]),
+])
+def test_a_model_that_cannot_pose_the_rows_is_refused(job_inputs, tmp_path, capsys, what,
+                                                      words):
+    """A model file whose arrays load but do not fit annot.h5's rows (fewer betas than its
+    shape's 10, another joint count than its pose's 24, too few rows in the LSP regressor)
+    is refused before any work, in one line naming the key: it used to fail in the first
+    chunk with a traceback, OUT made."""
+    import dataclasses
+    from densebody_addon.core import smpl
+    model = smpl.load_model(job_inputs["model"])
+    if what == "5 betas":
+        model = dataclasses.replace(model, shapedirs=model.shapedirs[:, :, :5])
+    elif what == "25 joints":
+        nj = model.num_joints
+        w = np.concatenate([model.weights, np.zeros((model.num_vertices, 1))], axis=1)
+        jr = np.concatenate([model.J_regressor, model.J_regressor[-1:]], axis=0)
+        pd = np.concatenate([model.posedirs, np.zeros(model.posedirs.shape[:2] + (9,))],
+                            axis=2)
+        model = dataclasses.replace(model, weights=w, J_regressor=jr, posedirs=pd,
+                                    parents=np.append(model.parents, nj - 1))
+    else:
+        model = dataclasses.replace(model, regressors={"cocoplus":
+                                                       model.regressors["cocoplus"][:5]})
+    path = tmp_path / "model.npz"
+    model.save_npz(path)
+    out = tmp_path / "out"
+    args = in_process_args(dict(job_inputs, model=path), job_inputs["annot"], out)
+    line = _refused(capsys, args, out, *words)
+    assert str(path) in line
+
+
 # ---- a template of another body (D2) and a broken template (D10, D11) ---------------------
 def _template_of(body, path, size=64):
     from densebody_addon.core import posmap, uvmap

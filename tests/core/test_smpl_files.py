@@ -56,6 +56,12 @@ def _good(body):
     ("weights", lambda a: a * 0.98, "key 'weights': expected rows that sum to 1"),
     ("kintree_table", lambda a: _set(a, (0, 3), 6), "key 'kintree_table': expected a tree"),
     ("f", lambda a: a + 10 ** 6, "key 'f': expected vertex indices"),
+    # finite in float64, past float32's range: the LBS buffers would overflow
+    ("v_template", lambda a: a * 1e39, "key 'v_template': expected values within +-100"),
+    # a body 1e8 m from its origin: float32 keeps nothing of its shape
+    ("v_template", lambda a: a + 1e8, "key 'v_template': expected values within +-100"),
+    ("shapedirs", lambda a: _set(a, (3, 1, 2), 5e3), "key 'shapedirs': expected values within"),
+    ("posedirs", lambda a: _set(a, (3, 1, 2), -5e3), "key 'posedirs': expected values within"),
 ])
 def test_bad_model_files_name_file_key_and_problem(tmp_path, small_body, key, change, expect):
     data = _good(small_body)
