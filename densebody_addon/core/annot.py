@@ -125,7 +125,9 @@ class AnnotFile:
                     name = name.decode("utf-8")
                 except UnicodeDecodeError:
                     self.fail("imagename", "UTF-8 names", f"undecodable bytes in row {a + k}")
-            name = str(name)
+            elif not isinstance(name, str):      # an object dataset of arrays, numbers, ...
+                self.fail("imagename", "strings or bytes",
+                          f"{type(name).__name__} {name!r:.60} in row {a + k}")
             # a leading "/" is DenseBody's form (its loader joins root + name): relative too
             if not name.strip("/") or ".." in name.split("/") or "\\" in name or "\x00" in name:
                 self.fail("imagename", "relative names without '..', '\\' or NUL",

@@ -174,7 +174,7 @@ def work(out, options, model, template, annot, chunks, tmp=None, stop=None,
             if stop is not None and stop():
                 return done
             part, meshes, joints = process_chunk(
-                model, template, options, annot.rows(a, b), a,
+                model, template, options, _rows(annot, a, b), a,
                 lambda rel, buf: writer.write(os.path.join(out, rel), buf), frame_maps, bake,
                 crop)
             end_chunk = getattr(writer, "end_chunk", None)     # h5: the chunk's part file
@@ -187,6 +187,17 @@ def work(out, options, model, template, annot, chunks, tmp=None, stop=None,
             set_threads(threads)
         writer.close()
     return done
+
+
+def _rows(annot, a, b) -> dict:
+    """annot.h5's rows a:b; a chunk that cannot be read (a damaged block, storage gone since
+    the start) ends the run in its one line, what is done kept."""
+    from ..core.annot import AnnotError
+    try:
+        return annot.rows(a, b)
+    except AnnotError as exc:
+        raise JobFailed(f"{exc}; what is done is kept: mend the file and run the same command "
+                        "again") from None
 
 
 def worker_main(out, shard, index: int, count: int, tmp: str = None) -> None:
@@ -276,10 +287,10 @@ class _ForkContext:
                      stop=lambda: os.getppid() != self.parent, frame_maps=self.frame_maps)
             return 0
         except BaseException as exc:     # noqa: B902 - said on stderr, the status tells
-            if not isinstance(exc, (JobError, KeyboardInterrupt)):
+            if not isinstance(exc, (JobError, JobFailed, KeyboardInterrupt)):
                 traceback.print_exc()
             said = " ".join(str(exc).split())
-            if not isinstance(exc, JobError):
+            if not isinstance(exc, (JobError, JobFailed)):
                 said = f"{type(exc).__name__}: {said}"
             print(f"error: {said}", file=sys.stderr)
             return 130 if isinstance(exc, KeyboardInterrupt) else 1

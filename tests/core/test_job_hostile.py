@@ -258,6 +258,54 @@ def test_broken_hdf5_structures_are_one_line(job_inputs, tmp_path, capsys, kind)
     _refused(capsys, in_process_args(job_inputs, path, out), out, str(path))
 
 
+def test_names_that_are_not_strings_are_refused(job_inputs, tmp_path, capsys):
+    """An object dataset of int arrays as imagename: each used to become a map named after
+    the array's repr ('maps/[ 8  9 10 11].npy')."""
+    data = _data(job_inputs, 20)
+    names = data.pop("imagename")
+    path = annot_at(tmp_path, dict(data, imagename=names))
+    with h5py.File(path, "a") as fh:
+        del fh["imagename"]
+        ds = fh.create_dataset("imagename", (20,), dtype=h5py.vlen_dtype(np.int32))
+        for i in range(20):
+            ds[i] = np.arange(i % 5 + 1, dtype=np.int32) + i
+    out = tmp_path / "out"
+    _refused(capsys, in_process_args(job_inputs, path, out), out, str(path), "key 'imagename'",
+             "expected strings or bytes", "ndarray", "row 0")
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_a_damaged_chunk_of_annot_ends_the_run_in_one_line(job_inputs, tmp_path, workers):
+    """A block of annot.h5 whose checksum fails (HDF5's fletcher32 filter; a bad sector): the
+    check at the start reads no rows, so the chunk that holds it fails mid-run: status 1 and
+    one line naming the file, the key and the rows, what is done kept; it used to end in a
+    traceback."""
+    data = _data(job_inputs, 300)
+    path = tmp_path / "annot.h5"
+    with h5py.File(path, "w") as fh:
+        annot.write_annot(tmp_path / "plain.h5", data)
+        with h5py.File(tmp_path / "plain.h5") as plain:
+            for key in plain:
+                if key == "pose":
+                    fh.create_dataset(key, data=plain[key][()], chunks=(20, 72),
+                                      fletcher32=True)
+                else:
+                    plain.copy(key, fh)
+    with h5py.File(path) as fh:
+        at = fh["pose"].id.get_chunk_info_by_coord((180, 0)).byte_offset + 100
+    raw = bytearray(path.read_bytes())
+    raw[at] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    out = tmp_path / "out"
+    res = run_job(*job_args(dict(job_inputs, annot=path), out, "--workers", workers))
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 1, res.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
+    assert f"{path}: key 'pose': rows 128..192 cannot be read" in lines[0], lines
+    assert "what is done is kept" in lines[0]
+    assert (out / "parts").is_dir() and len(os.listdir(out / "parts")) >= 1
+
+
 # ---- job folders that are not what they claim (D15, D21) ----------------------------------
 @pytest.mark.parametrize("content", ["[1, 2]", '{"job": 5}', "{not json", ""])
 def test_a_bad_job_json_is_one_line_for_a_run_and_a_merge(job_inputs, tmp_path, capsys,
