@@ -107,6 +107,56 @@ class AnnotFile:
             ds = self._dataset(key)
             if ds.size not in (1, n) or (ds.ndim > 1 and ds.size != n):
                 self.fail(key, f"one value or {n} (one per row)", ds.shape)
+        for key in REQUIRED + ("height", self.width_key) + (
+                ("center",) if "center" in keys else ()):
+            self._check_storage(key, self._dataset(key))
+
+    def _beside(self, name):
+        """A file another file names, as HDF5 finds it: absolute, or beside this file, or
+        in the working folder; None where it is in none."""
+        if os.path.isabs(name):
+            return name if os.path.isfile(name) else None
+        for where in (os.path.join(os.path.dirname(os.path.abspath(self.path)), name), name):
+            if os.path.isfile(where):
+                return where
+        return None
+
+    def _check_storage(self, key, ds):
+        """A dataset whose values live in other files (a virtual dataset's sources, external
+        raw storage): each of those must be there and whole. HDF5 reads a missing source as
+        the fill value and a short raw file as zeros, without a word: rows of zeros."""
+        import h5py
+        if ds.is_virtual:
+            for source in ds.virtual_sources():
+                if source.file_name == ".":
+                    continue
+                where = self._beside(source.file_name)
+                if where is None:
+                    self.fail(key, "a virtual dataset whose sources exist",
+                              f"its source {source.file_name} missing")
+                try:
+                    with h5py.File(where, "r") as fh:
+                        found = isinstance(fh.get(source.dset_name), h5py.Dataset)
+                except OSError as exc:
+                    self.fail(key, "a virtual dataset whose sources are HDF5 files",
+                              f"{where} ({' '.join(str(exc).split())})")
+                if not found:
+                    self.fail(key, "a virtual dataset whose sources exist",
+                              f"no dataset {source.dset_name!r} in {where}")
+        segments = ds.external
+        if segments:
+            need, start = ds.size * ds.dtype.itemsize, 0
+            for name, offset, size in segments:
+                if start >= need:
+                    break
+                where = self._beside(name)
+                if where is None:
+                    self.fail(key, "external raw data files that exist", f"{name} missing")
+                part = min(size, need - start)
+                if os.path.getsize(where) < offset + part:
+                    self.fail(key, f"external raw data of {offset + part} bytes in {where}",
+                              f"{os.path.getsize(where)} bytes")
+                start += part
 
     def _read(self, key, a, b):
         try:

@@ -235,6 +235,58 @@ def test_an_empty_annot_is_refused(job_inputs, tmp_path, capsys):
     _refused(capsys, in_process_args(job_inputs, path, out), out, str(path), "at least one row")
 
 
+def _pose_elsewhere(path, data, tmp_path, kind):
+    """annot.h5 at ``path`` whose pose lives in another file: a virtual dataset over
+    pose.h5, or external raw storage in pose.bin; ``kind`` says what of that is broken."""
+    pose = np.asarray(data["pose"], np.float64)
+    annot.write_annot(path, data)
+    with h5py.File(path, "a") as fh:
+        del fh["pose"]
+        if kind.startswith("virtual"):
+            with h5py.File(tmp_path / "pose.h5", "w") as src:
+                src["pose" if "missing dataset" not in kind else "other"] = pose
+            layout = h5py.VirtualLayout(shape=pose.shape, dtype="f8")
+            layout[:] = h5py.VirtualSource("pose.h5", "pose", shape=pose.shape)
+            fh.create_virtual_dataset("pose", layout, fillvalue=0)
+        else:
+            raw = pose.tobytes()
+            (tmp_path / "pose.bin").write_bytes(raw[:len(raw) // 2] if "short" in kind else raw)
+            fh.create_dataset("pose", pose.shape, "f8",
+                              external=[(str(tmp_path / "pose.bin"), 0, len(raw))])
+    if "missing file" in kind:
+        os.remove(tmp_path / ("pose.h5" if kind.startswith("virtual") else "pose.bin"))
+
+
+@pytest.mark.parametrize("kind,words", [
+    ("virtual, missing file", ["key 'pose'", "sources exist", "pose.h5 missing"]),
+    ("virtual, missing dataset", ["key 'pose'", "no dataset 'pose' in"]),
+    ("external, missing file", ["key 'pose'", "external raw data files that exist"]),
+    ("external, short file", ["key 'pose'", "external raw data of", "bytes"]),
+])
+def test_annot_values_in_other_files_must_be_there_whole(job_inputs, tmp_path, capsys, kind,
+                                                         words):
+    """HDF5 reads a virtual dataset's missing source as its fill value and a short external
+    raw file as zeros, without a word: every row's pose was zero (the rest pose), a silently
+    wrong dataset. Refused before any work; whole ones run (last case)."""
+    data = _data(job_inputs, 20)
+    path = tmp_path / "annot.h5"
+    _pose_elsewhere(path, data, tmp_path, kind)
+    out = tmp_path / "out"
+    _refused(capsys, in_process_args(job_inputs, path, out), out, str(path), *words)
+
+
+@pytest.mark.parametrize("kind", ["virtual", "external"])
+def test_annot_values_in_other_files_that_are_whole_run(job_inputs, tmp_path, capsys, kind):
+    data = _data(job_inputs, 20)
+    path = tmp_path / "annot.h5"
+    _pose_elsewhere(path, data, tmp_path, kind)
+    out = tmp_path / "out"
+    code, lines = run_main(capsys, *in_process_args(job_inputs, path, out))
+    assert code == 0, lines
+    assert np.array_equal(dataset.load_dataset(out)["pose"],
+                          np.asarray(data["pose"])[[r for r in range(20) if r not in NAN_ROWS]])
+
+
 @pytest.mark.parametrize("kind", ["dangling soft link", "external link", "corrupt"])
 def test_broken_hdf5_structures_are_one_line(job_inputs, tmp_path, capsys, kind):
     data = _data(job_inputs, 20)
