@@ -179,7 +179,9 @@ def _run(argv) -> int:
         # every ending is an event, with the status that follows, and a line of the log
         status, line = ending(exc)
         out = args.merge or args.out or (args.demo and os.path.join(args.demo, "dataset"))
-        log = os.path.join(out, "bake_dataset.log") if out and os.path.isdir(out) else None
+        # the log of a job folder a run of this job made (a refused run leaves others' be)
+        log = os.path.join(out, "bake_dataset.log") if out else None
+        log = log if log and os.path.isfile(log) else None
         reporter = events_mod.Reporter(log, quiet=True, events=events)
         reporter.emit("error", message=line, status=status)
         reporter.close()

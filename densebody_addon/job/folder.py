@@ -107,7 +107,7 @@ def _read_job_json(path):
     try:
         with open(path, encoding="utf-8") as fh:
             job = json.load(fh)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:     # RecursionError: [[[[...
         raise JobError(f"{path}: not a readable job.json ({exc})") from None
     if not isinstance(job, dict):
         raise JobError(f"{path}: expected the job's record (an object), found "
@@ -125,9 +125,19 @@ def _read_job_json(path):
 
 
 def prepare(out, record: dict, template, tmp=None) -> None:
-    """job.json and uv_template.npz in OUT; a folder of another job (or with a job.json that
-    is not one) is refused."""
+    """job.json and uv_template.npz in OUT (see :func:`check_folder`)."""
+    check_folder(out, record)
     os.makedirs(os.path.join(out, "parts"), exist_ok=True)
+    save_json(os.path.join(out, "job.json"), record, tmp_dir=tmp)
+    # written every run, not only when missing: a uv_template.npz found in OUT may be another
+    # template's (the same template gives the same bytes)
+    template.meta.pop("path", None)
+    template.save(os.path.join(out, "uv_template.npz"))
+
+
+def check_folder(out, record: dict) -> None:
+    """OUT is new, or this job's folder: a folder of another job (or with a job.json that is
+    not one) is refused, before anything is written in it."""
     path = os.path.join(out, "job.json")
     if os.path.exists(path):
         try:
@@ -145,11 +155,6 @@ def prepare(out, record: dict, template, tmp=None) -> None:
                                "folder is written by one encoder), or use another --out")
             raise JobError(f"{path}: this folder holds another job (different "
                            f"{', '.join(diff)}); use another --out, or delete the folder")
-    save_json(path, record, tmp_dir=tmp)
-    tpl_path = os.path.join(out, "uv_template.npz")
-    if not os.path.exists(tpl_path):
-        template.meta.pop("path", None)
-        template.save(tpl_path)
 
 
 def load_job(out):

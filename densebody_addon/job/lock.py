@@ -141,7 +141,7 @@ class JobLock:
             holder = json.loads(raw.decode("utf-8"))
             if not isinstance(holder, dict):
                 holder = None
-        except ValueError:
+        except (ValueError, RecursionError):
             holder = None
         return holder, time.time() - st.st_mtime, (raw, st.st_mtime_ns, st.st_ino)
 

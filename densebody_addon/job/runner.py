@@ -57,10 +57,14 @@ def run(request: JobRequest) -> dict:
                          request.template, request.fbx, request.uv_layer)
     out, options, shard = request.out, inputs.options, tuple(request.shard)
     try:
+        folder.check_folder(out, inputs.record)       # another job's folder: left as it is
         os.makedirs(out, exist_ok=True)
     except OSError as exc:
         inputs.annot.close()
         raise JobError(f"{out}: cannot make the output folder ({exc.strerror})") from None
+    except BaseException:
+        inputs.annot.close()
+        raise
     reporter = Reporter(os.path.join(out, LOG_NAME), request.quiet, request.events)
     lock = JobLock(out, _lock_name(shard))
     held = False

@@ -359,18 +359,39 @@ def test_a_damaged_chunk_of_annot_ends_the_run_in_one_line(job_inputs, tmp_path,
 
 
 # ---- job folders that are not what they claim (D15, D21) ----------------------------------
-@pytest.mark.parametrize("content", ["[1, 2]", '{"job": 5}', "{not json", ""])
+@pytest.mark.parametrize("content", ["[1, 2]", '{"job": 5}', "{not json", "",
+                                     "[" * 100000 + "]" * 100000,       # RecursionError
+                                     '{"name": "my other project"}'])
 def test_a_bad_job_json_is_one_line_for_a_run_and_a_merge(job_inputs, tmp_path, capsys,
                                                          content):
+    """A folder whose job.json is not this job's is refused in one line, by a run and by a
+    merge, and left as it was: nothing added to it (it used to gain parts/ and a log)."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "job.json").write_text(content)
+    (out / "theirs.txt").write_text("someone's file")
     code, lines = run_main(capsys, *job_args(job_inputs, out, "--workers", "0"))
     assert code == 2 and len(lines) == 1 and "job.json" in lines[0], lines
     code, lines = run_main(capsys, "--merge", out)
     assert code == 2 and len(lines) == 1 and "job.json" in lines[0], lines
     assert (out / "job.json").read_text() == content           # left as it was
-    assert not (out / "maps").exists() and not (out / "annot_convert.npy").exists()
+    assert sorted(os.listdir(out)) == ["job.json", "theirs.txt"]
+
+
+def test_a_uv_template_found_in_out_is_replaced_by_the_jobs(job_inputs, small_body, tmp_path,
+                                                           capsys):
+    """OUT/uv_template.npz is the template the maps were made with: one found in a new OUT
+    (another body's, left by hand) used to be kept; it is written over with the job's, and
+    the run ends with a clean run's bytes."""
+    clean, out = tmp_path / "clean", tmp_path / "out"
+    assert run_main(capsys, *job_args(job_inputs, clean, "--workers", "0"))[0] == 0
+    out.mkdir()
+    other = tmp_path / "other_body"
+    other.mkdir()
+    _template_of(small_body, other / "t.npz", size=96)
+    (out / "uv_template.npz").write_bytes((other / "t.npz").read_bytes())
+    assert run_main(capsys, *job_args(job_inputs, out, "--workers", "0"))[0] == 0
+    assert tree_digest(out) == tree_digest(clean)
 
 
 def test_merge_refuses_an_annot_edited_after_the_shards(job_inputs, tmp_path, capsys):
@@ -436,7 +457,7 @@ def _holder(path, age=0.0, **fields):
 
 
 def test_an_unreadable_lock_is_stale_after_the_grace_period(tmp_path):
-    for content in ("", "{trunc", "[1]"):
+    for content in ("", "{trunc", "[1]", "[" * 60000):      # the last: RecursionError
         path = tmp_path / ".lock-0-of-1"
         path.write_text(content)
         with pytest.raises(job_options.JobError, match="cannot be read yet"):
