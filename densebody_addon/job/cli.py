@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import re
 import signal
 import sys
 
@@ -32,8 +33,22 @@ USAGE = """\
   blender -b --python-exit-code 1 -P blender_scripts/bake_dataset.py -- (the same arguments)"""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the job's one-line endings: a usage error is one line (the usage is
+    --help's), and option values may be negative numbers in any spelling (``-1e3``, which
+    argparse would take for an option)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse's own pattern knows -5 and -.5, not -1e3 or -5.
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"error: {message} (see --help)\n")
+
+
 def parser():
-    p = argparse.ArgumentParser(prog="bake_dataset.py", usage=USAGE,
+    p = _Parser(prog="bake_dataset.py", usage=USAGE,
                                 description="The dataset job: a Human3.6M-style annot.h5 -> "
                                 "one UV position map per image + annot_convert.npy.")
     p.add_argument("--annot", help="annot.h5 (HMR's Human3.6M layout)")

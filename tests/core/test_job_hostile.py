@@ -125,6 +125,33 @@ def test_densebodys_leading_slash_is_relative_and_kept(job_inputs, tmp_path, cap
     assert all((out / m).is_file() for m in ds["mapname"])       # under OUT
 
 
+@pytest.mark.parametrize("extra,said", [
+    (["--size", "x"], "error: argument --size: invalid int value: 'x' (see --help)"),
+    (["--format", "gif"], "error: argument --format: invalid choice: 'gif'"),
+    (["--value-range", "1", "2"], "error: argument --value-range: expected 6 arguments"),
+    (["--no-such-option"], "error: unrecognized arguments: --no-such-option"),
+])
+def test_a_usage_error_is_one_line(job_inputs, tmp_path, extra, said):
+    """argparse's usage errors end as every other bad input: status 2 and one line (argparse
+    prints its whole usage first; --help still does)."""
+    res = run_job(*job_args(job_inputs, tmp_path / "out"), *extra)
+    assert res.returncode == 2
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert res.stderr.startswith(said), res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_value_range_in_exponent_notation_is_numbers(job_inputs, tmp_path):
+    """--value-range -1e3 ...: argparse took '-1e3' for an option and refused six good
+    numbers."""
+    out = tmp_path / "out"
+    res = run_job(*job_args(job_inputs, out, "--encoding", "fixed", "--limit", "64",
+                            "--value-range", "-1e3", "-2.5E+1", "-.5", "1e3", "25.", "0.5"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((out / "job.json").read_text())["job"]["value_range"] == \
+        [-1000.0, -25.0, -0.5, 1000.0, 25.0, 0.5]
+
+
 # ---- rows no real dataset has (D7, D8, ranges) --------------------------------------------
 def test_degenerate_and_wild_rows_are_skipped_with_their_reason(job_inputs, tmp_path, capsys):
     data = _data(job_inputs, 64)
