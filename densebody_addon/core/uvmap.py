@@ -44,7 +44,8 @@ import numpy as np
 from .align import fit_similarity
 from .files import save_npz
 from .pixels import uv_to_pixel
-from .posmap import MARGIN_MODES, Lookup, MissingLookupError, encode, gather, image_rows
+from .posmap import (MARGIN_MODES, Lookup, MissingLookupError, encode, gather, image_rows,
+                     margin_passes)
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -271,6 +272,8 @@ class UVTemplate:
 _LOOKUP_MEMBERS = ("pixel", "face", "bary", "margin_pixel", "margin_nbr", "margin_coef",
                    "margin_offsets", "settings")
 _WEIGHT_TOL = 1e-3   # barycentric weights / margin coefficients: sum to 1 within this
+_CENTRE_TOL = 0.05   # px: a covered pixel's weights give its centre within this (Cycles'
+                     # baked weights: 0.002 px, the rasterizer's: 1e-5)
 _MAX_SIZE = 1 << 15
 
 
@@ -450,10 +453,11 @@ class _TemplateFile:
                 self.fail(f"lookup{size}_pixel", f"an image size in [1, {_MAX_SIZE}]", size)
         return sorted(sizes)
 
-    def lookup(self, size: int, num_faces: int) -> Lookup:
+    def lookup(self, size: int, num_faces: int, texcoords=None, vt_faces=None) -> Lookup:
         """The checked lookup of ``size``: covered pixels ascending, in the image, on existing
-        triangles with weights that sum to 1; margin passes that only read pixels filled
-        before them, with coefficients that sum to 1."""
+        triangles with weights that sum to 1 and put the pixel's centre on its triangle (with
+        ``texcoords`` and ``vt_faces``); margin passes that only read pixels filled before
+        them, with coefficients that sum to 1, and are the passes its covered pixels give."""
         def key(name):
             return f"lookup{size}_{name}"
         area = size * size
@@ -472,6 +476,9 @@ class _TemplateFile:
             self.fail(key("bary"), "barycentric weights in [0, 1]",
                       f"values in [{bary.min():.6g}, {bary.max():.6g}]")
         self.sums_to_one(key("bary"), bary, "weights")
+        if texcoords is not None and n:
+            self._on_their_triangles(key, size, pixel, self.arrays[key("face")], bary,
+                                     texcoords, vt_faces)
         margin_pixel = self.indices(key("margin_pixel"), self.array(key("margin_pixel"), "i",
                                                                     (None,)),
                                     0, area, "pixel indices")
@@ -502,8 +509,37 @@ class _TemplateFile:
             self.fail(key("margin_nbr"), "neighbours filled in an earlier pass",
                       f"margin pixel {margin_pixel[k]} reads a pixel filled later or never "
                       f"({int(late.any(axis=1).sum())} such pixels)")
+        # the margin is derived from the coverage alone (posmap.margin_passes): one that is
+        # not (weights of 1e4 and 1 - 1e4 still sum to 1) would write values far off the body
+        covered = np.zeros(area, bool)
+        covered[pixel] = True
+        derived = margin_passes(covered.reshape(size, size), int(settings[0]),
+                                MARGIN_MODES[int(settings[1])])
+        for name, stored, want in zip(("margin_pixel", "margin_nbr", "margin_coef",
+                                       "margin_offsets"), (margin_pixel, nbr, coef, offsets),
+                                      derived):
+            same = stored.shape == want.shape and (
+                np.allclose(stored, want, rtol=0, atol=1e-5) if name == "margin_coef"
+                else np.array_equal(stored, want))
+            if not same:
+                self.fail(key(name), f"the margin passes its covered pixels give (margin "
+                          f"{int(settings[0])}, {MARGIN_MODES[int(settings[1])]})",
+                          "other values")
         return Lookup.from_arrays(size, {name: self.arrays[key(name)]
                                          for name in _LOOKUP_MEMBERS})
+
+    def _on_their_triangles(self, key, size, pixel, face, bary, texcoords, vt_faces):
+        """Each covered pixel's weights, applied to its triangle's UV corners, give its centre
+        (:func:`.pixels.uv_to_pixel`): a lookup that points pixels at other triangles spreads
+        the map across the wrong part of the body."""
+        corners = np.asarray(texcoords, np.float64)[np.asarray(vt_faces)[face]]   # (n, 3, 2)
+        at = uv_to_pixel(np.einsum("pk,pkd->pd", np.asarray(bary, np.float64), corners), size)
+        off = np.abs(at - np.stack(np.divmod(pixel, size), axis=1)).max(axis=1)
+        worst = int(np.argmax(off))
+        if off[worst] > _CENTRE_TOL:
+            self.fail(key("face"), "triangles and weights that give each pixel's centre",
+                      f"pixel {int(pixel[worst])} {off[worst]:.3g} px off "
+                      f"({int(np.count_nonzero(off > _CENTRE_TOL))} such pixels)")
 
     def template(self, cls) -> "UVTemplate":
         meta = self.meta()
@@ -531,7 +567,8 @@ class _TemplateFile:
                 offsets, np.searchsorted(vt_to_v, np.arange(nv + 1))):
             self.fail("v_to_vt_offsets", "the offsets of vt_to_v", "other values")
         rest = self.array("rest_vertices", "f", (nv, 3), required=False)
-        lookups = {size: self.lookup(size, nf) for size in self.lookup_sizes(meta)}
+        lookups = {size: self.lookup(size, nf, texcoords, vt_faces)
+                   for size in self.lookup_sizes(meta)}
         tpl = cls(texcoords, vt_faces.astype(np.int64), faces.astype(np.int64),
                   vt_to_v.astype(np.int64), nv, meta, lookups, rest)
         tpl.meta["path"] = self.path
@@ -650,6 +687,25 @@ def _edge_quantiles(faces: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     return np.sqrt(np.partition(sq, ranks)[ranks])
 
 
+def _foreign_triangles(faces, model_faces, num_vertices: int) -> np.ndarray:
+    """(F,) bool: triangles of ``faces`` with an edge that is neither an edge of
+    ``model_faces`` nor the other diagonal of a quad two of its triangles make (the FBX's
+    quads are split along either diagonal; any other edge joins vertices the model's surface
+    does not)."""
+    def keys(a, b):
+        return np.minimum(a, b) * num_vertices + np.maximum(a, b)
+    mf = np.asarray(model_faces, np.int64)
+    edge = keys(mf.reshape(-1), mf[:, [1, 2, 0]].reshape(-1))
+    opposite = mf[:, [2, 0, 1]].reshape(-1)              # the corner across each edge
+    order = np.argsort(edge, kind="stable")
+    edge_sorted, across = edge[order], opposite[order]
+    shared = edge_sorted[1:] == edge_sorted[:-1]          # two triangles on one edge: a quad
+    allowed = np.union1d(edge, keys(across[:-1][shared], across[1:][shared]))
+    f = np.asarray(faces, np.int64)
+    mine = keys(f.reshape(-1), f[:, [1, 2, 0]].reshape(-1))
+    return ~np.isin(mine, allowed).reshape(-1, 3).all(axis=1)
+
+
 def check_template_fits_model(template: UVTemplate, model, template_name: str = None,
                               model_name: str = None) -> dict:
     """Check that ``template`` was made for ``model`` (an ``smpl.SMPLModel``): the same vertex
@@ -684,6 +740,13 @@ def check_template_fits_model(template: UVTemplate, model, template_name: str = 
             f"the model's own have {own[0]:.3g} and {own[1]:.3g} ({ratio[0]:.1f}x, "
             f"{ratio[1]:.1f}x; allowed {FIT_EDGE_RATIO[0]:g}x, {FIT_EDGE_RATIO[1]:g}x): the "
             f"template was built from another mesh with the same vertex count ({nv})")
+    foreign = _foreign_triangles(faces, model.faces, nv) if faces.size else np.zeros(0, bool)
+    if foreign.any():
+        k = int(np.argmax(foreign))
+        raise TemplateError(
+            f"{tname}: not a template of {mname}: {int(foreign.sum())} of its {len(faces)} "
+            f"triangles (the first: {k}, vertices {faces[k].tolist()}) join vertices that no "
+            f"edge of {mname}'s triangles joins, nor a quad's other diagonal")
     if template.rest_vertices is not None:
         scale, _, _, res = fit_similarity(template.rest_vertices, rest)
         height = float(np.ptp(rest, axis=0).max())

@@ -82,6 +82,23 @@ def test_rest_mesh_of_another_body_is_refused(small_body, small_model, other_bod
         uvmap.check_template_fits_model(t, small_model, "t.npz", "m.npz")
 
 
+@pytest.mark.parametrize("share", [0.04, 0.002])
+def test_a_template_with_a_few_rewired_triangles_is_refused(small_body, small_model, share):
+    """4% (or a few) of the triangles joining UV vertices at random, the rest the model's:
+    the edge-length quantiles did not see it (median and 95th percentile unchanged), and the
+    maps spread those triangles across the body."""
+    t = _template(small_body)
+    rng = np.random.default_rng(3)
+    rows = rng.choice(len(t.vt_faces), max(1, int(share * len(t.vt_faces))), replace=False)
+    t.vt_faces = t.vt_faces.copy()
+    t.vt_faces[rows] = rng.integers(0, len(t.texcoords), (len(rows), 3))
+    t.faces = t.vt_to_v[t.vt_faces]
+    with pytest.raises(uvmap.TemplateError) as err:
+        uvmap.check_template_fits_model(t, small_model)
+    assert f"{len(rows)} of its {len(t.faces)} triangles" in str(err.value), err.value
+    assert "nor a quad's other diagonal" in str(err.value)
+
+
 def test_legitimate_variants_pass(small_body, small_model):
     """Other diagonals of the quads (fans from the first corner), a rest mesh in an FBX's
     centimetres and z up, a rest mesh of another shape of the same model (as SMPL's male
@@ -268,7 +285,26 @@ VALUE_CASES = {
                           "vt_to_v", "vertex indices"),
     "vt_to_v negative": (_set("vt_to_v", 0, -1), "vt_to_v", "vertex indices"),
     "rest NaN": (_set("rest_vertices", (0, 0), np.nan), "rest_vertices", "finite"),
+    # found by the session-7 attack: weights that sum to 1, in range, but lie
+    "lookup faces elsewhere": (lambda a: _set(L + "face", slice(0, None, 20),
+                                              (a[L + "face"][::20] + 7) % len(a["faces"]))(a),
+                               L + "face", "each pixel's centre"),
+    "bary of another pixel": (lambda a: _set(L + "bary", 5, np.roll(a[L + "bary"][5], 1))(a),
+                              L + "face", "each pixel's centre"),
+    "margin coef far off": (lambda a: _far_off_margin(a), L + "margin_coef",
+                            "the margin passes its covered pixels give"),
 }
+
+
+def _far_off_margin(arrays):
+    """Margin pixel 0's coefficients 1e4 and 1 - 1e4 on two of its neighbours: the row still
+    sums to 1, and the pixel's value lands thousands of box widths off the body."""
+    coef = arrays[L + "margin_coef"].copy()
+    used = np.flatnonzero(arrays[L + "margin_nbr"][0] >= 0)
+    assert len(used) >= 2
+    coef[0] = 0
+    coef[0, used[:2]] = (1e4, 1 - 1e4)
+    arrays[L + "margin_coef"] = coef
 
 
 @pytest.mark.parametrize("case", sorted(VALUE_CASES))
