@@ -56,26 +56,16 @@ class MapStore:
             n, self.size = maps.shape[0], maps.shape[1]
             self.dtype = maps.dtype
             self.encoding = str(fh.attrs.get("encoding", ""))
-            self.levels = float(fh.attrs.get("levels", 0.0)) or 1.0
-            self.mask = self._dataset(fh, "mask")[()].astype(bool)
-            self.offset = np.asarray(self._dataset(fh, "map_offset")[()], np.float64)
-            self.scale = np.asarray(self._dataset(fh, "map_scale")[()], np.float64)
-            self.row = np.asarray(self._dataset(fh, "row")[()], np.int64)
-            self.names = [x.decode("utf-8") for x in self._dataset(fh, "imagename")[()]]
-            self.images = ([x.decode("utf-8") for x in self._dataset(fh, "image")[()]]
-                           if "image" in fh else None)
-            if "part_start" in fh and "part_file" in fh:
-                self._starts = np.asarray(fh["part_start"][()], np.int64)
-                self._files = [x.decode("utf-8") for x in fh["part_file"][()]]
-            for key, arr in (("map_offset", self.offset), ("map_scale", self.scale),
-                             ("row", self.row), ("imagename", self.names)):
-                if len(arr) != n:
-                    raise MapStoreError(f"{self.path}: key '{key}': expected {n} rows (as "
-                                        f"'maps' has), found {len(arr)}")
-            if self.mask.shape != (self.size, self.size):
-                raise MapStoreError(f"{self.path}: key 'mask': expected ({self.size}, "
-                                    f"{self.size}), found {self.mask.shape}")
-        except (KeyError, OSError, ValueError) as exc:
+            self.levels = self._levels(fh)
+            self.mask = self._array(fh, "mask", (self.size, self.size)).astype(bool)
+            self.offset = self._array(fh, "map_offset", (n, 3), finite=True)
+            self.scale = self._array(fh, "map_scale", (n, 3), finite=True)
+            self.row = self._array(fh, "row", (n,), kinds="iu").astype(np.int64)
+            self.names = self._strings(fh, "imagename", n)
+            self.images = self._strings(fh, "image", n) if "image" in fh else None
+            if "part_start" in fh or "part_file" in fh:
+                self._starts, self._files = self._parts_of(fh, maps, n)
+        except (KeyError, OSError, ValueError, TypeError, AttributeError, IndexError) as exc:
             self.close()
             if isinstance(exc, MapStoreError):
                 raise
@@ -87,6 +77,70 @@ class MapStore:
         if key not in fh:
             raise MapStoreError(f"{fh.filename}: key '{key}': missing")
         return fh[key]
+
+    def _fail(self, key, expected, found):
+        raise MapStoreError(f"{self.path}: key '{key}': expected {expected}, found {found}")
+
+    def _array(self, fh, key, shape, kinds="biuf", finite=False) -> np.ndarray:
+        """A small dataset read whole, of ``shape`` and a numeric dtype (``kinds``)."""
+        ds = self._dataset(fh, key)
+        if not hasattr(ds, "dtype") or ds.dtype.kind not in kinds or ds.shape != shape:
+            self._fail(key, f"{shape} numbers", f"{getattr(ds, 'shape', None)} of "
+                       f"{getattr(ds, 'dtype', type(ds).__name__)}")
+        arr = np.asarray(ds[()], np.float64 if kinds == "biuf" else None)
+        if finite and not np.isfinite(arr).all():
+            self._fail(key, "finite values", f"{int(np.count_nonzero(~np.isfinite(arr)))} "
+                       "NaN/inf entries")
+        return arr
+
+    def _strings(self, fh, key, n) -> list:
+        ds = self._dataset(fh, key)
+        if not hasattr(ds, "dtype") or ds.dtype.kind not in "SOU" or ds.shape != (n,):
+            self._fail(key, f"({n},) strings", f"{getattr(ds, 'shape', None)} of "
+                       f"{getattr(ds, 'dtype', type(ds).__name__)}")
+        out = []
+        for k, x in enumerate(ds[()]):
+            if isinstance(x, bytes):
+                try:
+                    x = x.decode("utf-8")
+                except UnicodeDecodeError:
+                    self._fail(key, "UTF-8 strings", f"undecodable bytes in row {k}")
+            if not isinstance(x, str):
+                self._fail(key, "strings", f"{type(x).__name__} in row {k}")
+            out.append(x)
+        return out
+
+    def _levels(self, fh) -> float:
+        raw = fh.attrs.get("levels", 0.0)
+        try:
+            levels = float(np.asarray(raw).reshape(()))
+        except (TypeError, ValueError):
+            levels = float("nan")
+        if not (np.isfinite(levels) and levels >= 0):
+            raise MapStoreError(f"{self.path}: attribute 'levels': expected 255, 65535 or 0 "
+                                f"(float maps), found {raw!r}")
+        return levels or 1.0
+
+    def _parts_of(self, fh, maps, n):
+        """part_start (P + 1,) from 0 to N and part_file (P,): which part file holds which
+        maps. They must say what the virtual dataset 'maps' says: the fast read takes a map
+        from its part file directly, and parts listed out of order would give another map."""
+        files = self._strings(fh, "part_file", len(fh["part_file"]) if "part_file" in fh
+                              else 0)
+        starts = self._array(fh, "part_start", (len(files) + 1,), kinds="iu").astype(np.int64)
+        if starts[0] != 0 or starts[-1] != n or np.any(np.diff(starts) < 0):
+            self._fail("part_start", f"offsets rising from 0 to {n}", starts.tolist()[:8])
+        if not maps.is_virtual:
+            self._fail("maps", "the virtual dataset over the parts part_file names",
+                       "a plain dataset")
+        listed = sorted((int(vs.vspace.get_select_bounds()[0][0]),
+                         os.path.normpath(vs.file_name)) for vs in maps.virtual_sources())
+        said = sorted((int(starts[p]), os.path.normpath(f)) for p, f in enumerate(files)
+                      if starts[p + 1] > starts[p])
+        if listed != said:
+            self._fail("part_file", "the parts and first rows of the virtual dataset 'maps'",
+                       "other parts or rows")
+        return starts, files
 
     def _file(self):
         """This process's handle (opened on first use in each process)."""

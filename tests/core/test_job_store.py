@@ -238,3 +238,70 @@ def test_a_job_json_without_the_new_options_resumes(job_inputs, tmp_path):
     res = run_job(*args(out))
     assert res.returncode == 0, res.stderr[-2000:]
     assert tree_digest(out) == tree_digest(clean)
+
+
+def _edited_store(h5_run, tmp_path, edit):
+    """A copy of the h5 run's OUT whose maps.h5 ``edit(fh)`` changed (h5py, mode a)."""
+    import shutil
+    out = tmp_path / "store"
+    shutil.copytree(h5_run, out)
+    with h5py.File(out / "maps.h5", "a") as fh:
+        edit(fh)
+    return out
+
+
+def _replace(key, value):
+    def edit(fh):
+        if key in fh:
+            del fh[key]
+        fh[key] = value
+    return edit
+
+
+def _swap_parts(fh):
+    files = fh["part_file"][()].copy()
+    files[[0, 1]] = files[[1, 0]]
+    del fh["part_file"]
+    fh["part_file"] = files
+
+
+HOSTILE_STORES = {
+    "part_start cut short": (_replace("part_start", np.array([0])), "part_start"),
+    "part_start scalar": (_replace("part_start", np.int64(0)), "part_start"),
+    "part_file one entry": (lambda fh: _replace("part_file", fh["part_file"][:1])(fh),
+                            "part_start"),
+    "parts listed out of order": (_swap_parts, "part_file"),
+    "map_offset scalar": (_replace("map_offset", 0.5), "map_offset"),
+    "map_scale NaN": (lambda fh: _replace("map_scale", np.where(
+        np.arange(len(fh["map_scale"]))[:, None] == 3, np.nan, fh["map_scale"][()]))(fh),
+        "map_scale"),
+    "imagename floats": (lambda fh: _replace("imagename", np.zeros(len(fh["imagename"])))(fh),
+                         "imagename"),
+    "image of 3 rows": (_replace("image", np.array([b"a", b"b", b"c"])), "image"),
+    "levels an array": (lambda fh: fh.attrs.__setitem__("levels", np.arange(3.0)), "levels"),
+    "levels NaN": (lambda fh: fh.attrs.__setitem__("levels", np.nan), "levels"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_STORES))
+def test_a_hostile_maps_h5_is_one_store_error(h5_run, tmp_path, case):
+    """A maps.h5 edited by hand or damaged: one MapStoreError naming the file and the key,
+    at open; these raised IndexError, TypeError or AttributeError from inside, or (parts
+    listed out of order, levels NaN) read other maps, or NaN maps, without a word."""
+    edit, key = HOSTILE_STORES[case]
+    out = _edited_store(h5_run, tmp_path, edit)
+    with pytest.raises(MapStoreError) as err:
+        MapStore(out)
+    said = str(err.value)
+    assert said.startswith(str(out / "maps.h5")) and "\n" not in said, said
+    assert f"'{key}'" in said, said
+
+
+def test_the_store_reads_each_map_as_its_virtual_dataset_has_it(h5_run):
+    """The fast read (a part file at an offset) and h5py's read of the virtual dataset give
+    the same map for every index."""
+    store = MapStore(h5_run)
+    with h5py.File(h5_run / "maps.h5") as fh:
+        for k in range(0, len(store), 7):
+            assert np.array_equal(store.stored(k), fh["maps"][k]), k
+    store.close()
