@@ -13,7 +13,7 @@ import zipfile
 
 import numpy as np
 
-__all__ = ["save_npz", "save_npy", "save_json", "save_text", "temporary_name", "file_sha256"]
+__all__ = ["zip_bomb", "save_npz", "save_npy", "save_json", "save_text", "temporary_name", "file_sha256"]
 
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
@@ -26,6 +26,23 @@ def temporary_name(path, tmp_dir=None) -> str:
     if tmp_dir is not None:
         return os.path.join(os.fspath(tmp_dir), f"{os.getpid()}-{tail}")
     return os.path.join(head, f".{tail}.{os.getpid()}.part")
+
+
+# a compressed .npz member may unpack to at most this many times its packed size (float
+# arrays deflate to 0.8-0.95 of their size, index arrays to a third; 1 GiB of zeros packs
+# into a kilobyte) once it is larger than BOMB_FLOOR bytes
+BOMB_RATIO, BOMB_FLOOR = 50, 1 << 24
+
+
+def zip_bomb(info: zipfile.ZipInfo) -> str:
+    """Why the zip member ``info`` must not be unpacked ("" if it may): one that would
+    inflate far beyond anything an array packs to, as a zip bomb does."""
+    if info.compress_type == zipfile.ZIP_STORED or info.file_size <= BOMB_FLOOR:
+        return ""
+    if info.file_size > BOMB_RATIO * max(info.compress_size, 1):
+        return (f"a member of {info.file_size:,} bytes packed into {info.compress_size:,} "
+                "(a zip bomb, not an array)")
+    return ""
 
 
 def save_npz(path, arrays: dict, compress: bool = False, tmp_dir=None) -> None:

@@ -28,6 +28,7 @@ __all__ = ["MapStore", "MapStoreError", "STORE_NAME"]
 
 STORE_NAME = "maps.h5"
 STORE_VERSION = "densebody-maps-1"
+MAX_SIZE = 4096       # pixels a side: a map of the mask's size is read whole (DenseBody: 256)
 
 
 class MapStoreError(ValueError):
@@ -54,17 +55,28 @@ class MapStore:
                 raise MapStoreError(f"{self.path}: key 'maps': expected (N, S, S, 3), found "
                                     f"{maps.shape}")
             n, self.size = maps.shape[0], maps.shape[1]
+            if not 1 <= self.size <= MAX_SIZE:
+                self._fail("maps", f"maps of 1 to {MAX_SIZE} pixels a side", maps.shape)
             self.dtype = maps.dtype
             self.encoding = str(fh.attrs.get("encoding", ""))
             self.levels = self._levels(fh)
+            if self.dtype.kind not in "uf" or (self.dtype.kind == "u" and self.levels != float(
+                    np.iinfo(self.dtype).max)) or (self.dtype.kind == "f" and self.levels != 1):
+                raise MapStoreError(f"{self.path}: attribute 'levels': expected the levels of "
+                                    f"the maps' {self.dtype} (255 for uint8, 65535 for uint16, "
+                                    f"0 for floats), found {fh.attrs.get('levels')!r}")
             self.mask = self._array(fh, "mask", (self.size, self.size)).astype(bool)
+            if not self.mask.any():
+                self._fail("mask", "the pixels the maps cover", "no pixel")
+            sources = maps.virtual_sources() if maps.is_virtual else []
+            self._sources_there(sources)
             self.offset = self._array(fh, "map_offset", (n, 3), finite=True)
             self.scale = self._array(fh, "map_scale", (n, 3), finite=True)
             self.row = self._array(fh, "row", (n,), kinds="iu").astype(np.int64)
             self.names = self._strings(fh, "imagename", n)
             self.images = self._strings(fh, "image", n) if "image" in fh else None
             if "part_start" in fh or "part_file" in fh:
-                self._starts, self._files = self._parts_of(fh, maps, n)
+                self._starts, self._files = self._parts_of(fh, maps, sources, n)
         except (KeyError, OSError, ValueError, TypeError, AttributeError, IndexError) as exc:
             self.close()
             if isinstance(exc, MapStoreError):
@@ -121,7 +133,16 @@ class MapStore:
                                 f"(float maps), found {raw!r}")
         return levels or 1.0
 
-    def _parts_of(self, fh, maps, n):
+    def _sources_there(self, sources) -> None:
+        """Every part file the virtual dataset 'maps' reads (``sources``) is there: HDF5 reads
+        a missing one as zeros, without a word."""
+        for source in sources:
+            where = os.path.join(os.path.dirname(self.path), source.file_name)
+            if source.file_name != "." and not os.path.isfile(where):
+                self._fail("maps", "a virtual dataset whose part files exist",
+                           f"{source.file_name} missing")
+
+    def _parts_of(self, fh, maps, sources, n):
         """part_start (P + 1,) from 0 to N and part_file (P,): which part file holds which
         maps. They must say what the virtual dataset 'maps' says: the fast read takes a map
         from its part file directly, and parts listed out of order would give another map."""
@@ -134,7 +155,7 @@ class MapStore:
             self._fail("maps", "the virtual dataset over the parts part_file names",
                        "a plain dataset")
         listed = sorted((int(vs.vspace.get_select_bounds()[0][0]),
-                         os.path.normpath(vs.file_name)) for vs in maps.virtual_sources())
+                         os.path.normpath(vs.file_name)) for vs in sources)
         said = sorted((int(starts[p]), os.path.normpath(f)) for p, f in enumerate(files)
                       if starts[p + 1] > starts[p])
         if listed != said:

@@ -549,9 +549,22 @@ class _RestrictedUnpickler(pickle.Unpickler):
         raise UnsafePickleError(f"{self._source}: persistent ids are not allowed ({pid!r})")
 
 
-def _plain(obj):
+def _plain(obj, memo=None):
     """Replace stand-ins and NumPy placeholders by NumPy arrays, scalars and dtypes,
-    recursively through dicts, lists, tuples, sets and object arrays."""
+    recursively through dicts, lists, tuples, sets and object arrays. An object the pickle
+    refers to many times is converted once (``memo``): a 200-byte pickle of lists that hold
+    the same list twice, 30 levels deep, would otherwise be walked 2^30 times."""
+    if memo is None:
+        memo = {}
+    key = id(obj)
+    if key in memo:
+        return memo[key][1]
+    out = _plain_one(obj, memo)
+    memo[key] = (obj, out)            # obj kept alive: its id is not reused meanwhile
+    return out
+
+
+def _plain_one(obj, memo):
     if isinstance(obj, _Placeholder):
         if isinstance(obj, _Scalar):
             return obj.value
@@ -566,15 +579,15 @@ def _plain(obj):
         return obj.to_array()
     if isinstance(obj, np.ndarray) and obj.dtype.hasobject:
         if obj.size == 1:
-            return _plain(obj.reshape(-1)[0])     # how np.save / np.savez store one object
+            return _plain(obj.reshape(-1)[0], memo)   # how np.save / np.savez store one object
         out = np.empty_like(obj)                  # same shape and memory order
         for index in np.ndindex(obj.shape):
-            out[index] = _plain(obj[index])
+            out[index] = _plain(obj[index], memo)
         return out
     if isinstance(obj, dict):
-        return {_plain(k): _plain(v) for k, v in obj.items()}
+        return {_plain(k, memo): _plain(v, memo) for k, v in obj.items()}
     if isinstance(obj, (list, tuple, set, frozenset)):
-        return type(obj)(_plain(v) for v in obj)
+        return type(obj)(_plain(v, memo) for v in obj)
     return obj
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lbs, pickles
+from .files import zip_bomb
 
 __all__ = ["JOINT_NAMES", "LSP_NAMES", "COCOPLUS_NAMES", "ModelFileError", "SMPLModel",
            "SMPLOutput", "load_model", "read_model_arrays"]
@@ -47,8 +48,12 @@ def _npz_arrays(path: str) -> dict:
     except zipfile.BadZipFile as exc:
         raise ModelFileError(f"{path}: not an .npz archive ({exc})") from exc
     with zf:
-        for member in zf.namelist():
+        for info in zf.infolist():
+            member = info.filename
             key = member[:-4] if member.endswith(".npy") else member
+            bomb = zip_bomb(info)
+            if bomb:
+                raise ModelFileError(f"{path}: key '{key}': expected an array, found {bomb}")
             with zf.open(member) as fh:
                 version = np.lib.format.read_magic(fh)
                 read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
@@ -100,6 +105,8 @@ class _Checker:
                           f"keys {sorted(str(k) for k in self.raw)}")
             return None
         value = self.raw[key]
+        if isinstance(value, (list, tuple)):
+            _small_nesting(self, key, value)
         try:
             arr = np.asarray(value)
         except Exception:  # pragma: no cover - defensive
@@ -146,6 +153,19 @@ class _Checker:
                       f"({len(bad)} such rows)")
 
 
+def _small_nesting(check: _Checker, key, value, budget: int = 10 ** 6) -> None:
+    """A list (not an array) read as an array: at most ``budget`` items in all, counted
+    without building it (lists that hold one list twice, 30 deep, are 2^30 numbers)."""
+    stack, seen = [value], 0
+    while stack:
+        item = stack.pop()
+        if isinstance(item, (list, tuple)):
+            seen += len(item)
+            if seen > budget:
+                check.fail(key, f"an array of at most {budget:,} numbers", "a list of more")
+            stack.extend(item)
+
+
 def _parents_from_kintree(check: _Checker, num_joints: int) -> np.ndarray:
     if "kintree_table" in check.raw:
         table = check.get("kintree_table").astype(np.int64)
@@ -158,6 +178,8 @@ def _parents_from_kintree(check: _Checker, num_joints: int) -> np.ndarray:
             parents = parents[order]
     else:
         parents = check.get("parents").astype(np.int64).reshape(-1)
+        if len(parents) != num_joints:
+            check.fail("parents", f"{num_joints} entries (one per joint)", len(parents))
     parents[(parents < 0) | (parents >= num_joints)] = -1
     try:
         lbs.topological_order(parents)

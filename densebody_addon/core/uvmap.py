@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .align import fit_similarity
-from .files import save_npz
+from .files import save_npz, zip_bomb
 from .pixels import uv_to_pixel
 from .posmap import (MARGIN_MODES, Lookup, MissingLookupError, encode, gather, image_rows,
                      margin_passes)
@@ -274,7 +274,7 @@ _LOOKUP_MEMBERS = ("pixel", "face", "bary", "margin_pixel", "margin_nbr", "margi
 _WEIGHT_TOL = 1e-3   # barycentric weights / margin coefficients: sum to 1 within this
 _CENTRE_TOL = 0.05   # px: a covered pixel's weights give its centre within this (Cycles'
                      # baked weights: 0.002 px, the rasterizer's: 1e-5)
-_MAX_SIZE = 1 << 15
+_MAX_SIZE = 1 << 12   # a lookup's image size: its checks hold a few arrays of size^2 (DenseBody: 256)
 
 
 def _where(flat: int, shape) -> str:
@@ -313,6 +313,8 @@ class _TemplateFile:
         with archive:
             for info in archive.infolist():
                 key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                if zip_bomb(info):
+                    self.fail(key, "an .npy array", zip_bomb(info))
                 try:
                     with archive.open(info) as fh:
                         out[key] = self._read_member(key, fh, info.file_size)
@@ -469,6 +471,9 @@ class _TemplateFile:
                              "pixel indices")
         self.ascending(key("pixel"), pixel, strict=True)
         n = len(pixel)
+        if n == 0:
+            self.fail(key("pixel"), "covered pixels (a lookup of the body's UV layout)",
+                      "none")
         self.indices(key("face"), self.array(key("face"), "i", (n,)), 0, num_faces,
                      "triangle indices")
         bary = self.array(key("bary"), "f", (n, 3))

@@ -280,7 +280,27 @@ HOSTILE_STORES = {
     "image of 3 rows": (_replace("image", np.array([b"a", b"b", b"c"])), "image"),
     "levels an array": (lambda fh: fh.attrs.__setitem__("levels", np.arange(3.0)), "levels"),
     "levels NaN": (lambda fh: fh.attrs.__setitem__("levels", np.nan), "levels"),
+    "levels of uint16 on uint8 maps": (lambda fh: fh.attrs.__setitem__("levels", 65535.0),
+                                       "levels"),
+    "mask empty": (lambda fh: _replace("mask", np.zeros(fh["mask"].shape, np.uint8))(fh),
+                   "mask"),
+    "a part file gone, no part index": (lambda fh: _drop_index_and_a_part(fh), "maps"),
+    "maps 12000 px a side": (lambda fh: _huge_maps(fh), "maps"),
 }
+
+
+def _drop_index_and_a_part(fh):
+    first = fh["part_file"][0].decode()
+    del fh["part_start"], fh["part_file"]
+    os.remove(os.path.join(os.path.dirname(fh.filename), first))
+
+
+def _huge_maps(fh):
+    """Self-consistent shapes of 12,000 px a side, never written (8 kB of file)."""
+    n = len(fh["row"])
+    del fh["maps"], fh["mask"], fh["part_start"], fh["part_file"]
+    fh.create_dataset("maps", (n, 12000, 12000, 3), "u1", chunks=(1, 100, 100, 3))
+    fh.create_dataset("mask", (12000, 12000), "u1", chunks=(100, 100))
 
 
 @pytest.mark.parametrize("case", sorted(HOSTILE_STORES))

@@ -126,3 +126,54 @@ def test_kintree_with_joints_out_of_order_and_flat_shapedirs(tmp_path, small_bod
     m = smpl.load_model(_write(tmp_path, data))
     np.testing.assert_array_equal(m.parents, smpl.SMPL_PARENTS)
     np.testing.assert_array_equal(m.shapedirs, small_body.shapedirs)
+
+
+def test_a_pickle_of_shared_lists_loads_in_linear_time(tmp_path):
+    """'Billion laughs': a list holding one list twice, 30 levels deep, is 200 bytes of
+    pickle and 2^30 numbers; the loader walked every reference (hours, hundreds of GB) and
+    np.asarray would have built them. Refused at once."""
+    import pickle
+    import time
+    nested = [0.0]
+    for _ in range(30):
+        nested = [nested, nested]
+    path = tmp_path / "laughs.pkl"
+    path.write_bytes(pickle.dumps({"v_template": nested}, protocol=2))
+    assert path.stat().st_size < 400
+    start = time.perf_counter()
+    with pytest.raises(smpl.ModelFileError) as err:
+        smpl.load_model(path)
+    assert "key 'v_template': expected an array of at most 1,000,000 numbers" in str(err.value)
+    assert time.perf_counter() - start < 10
+
+
+def test_a_zip_bomb_npz_is_refused_before_it_unpacks(tmp_path, small_model):
+    """An .npz member of zeros deflated a thousandfold (64 MiB here; 1 GiB took 2 GB and 13 s):
+    refused from the zip's own sizes, before a byte is unpacked."""
+    import zipfile
+    path = tmp_path / "bomb.npz"
+    small_model.save_npz(tmp_path / "good.npz")
+    with zipfile.ZipFile(tmp_path / "good.npz") as good, \
+            zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for info in good.infolist():
+            if info.filename != "shapedirs.npy":
+                zf.writestr(info.filename, good.read(info))
+        with zf.open("shapedirs.npy", "w", force_zip64=True) as fh:
+            header = {"descr": "<f8", "fortran_order": False, "shape": (1 << 23,)}
+            np.lib.format.write_array_header_2_0(fh, header)
+            block = bytes(1 << 20)
+            for _ in range(1 << 6):              # 64 MiB of zeros
+                fh.write(block)
+    assert path.stat().st_size < 4 << 20
+    with pytest.raises(smpl.ModelFileError) as err:
+        smpl.load_model(path)
+    assert "key 'shapedirs'" in str(err.value) and "zip bomb" in str(err.value), err.value
+
+
+def test_parents_of_the_wrong_length_are_refused(tmp_path, small_model):
+    import dataclasses
+    path = tmp_path / "m.npz"
+    dataclasses.replace(small_model, parents=small_model.parents[:5]).save_npz(path)
+    with pytest.raises(smpl.ModelFileError) as err:
+        smpl.load_model(path)
+    assert "key 'parents': expected 24 entries (one per joint), found 5" in str(err.value)

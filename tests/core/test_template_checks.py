@@ -335,3 +335,40 @@ def test_command_line_refuses_bad_template_with_one_line(good_file, tmp_path, ca
         assert err[0].startswith(f"error: {bad}: key '{L}bary': expected finite values")
         assert not out.exists() and bad.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.npz"]
+
+
+def test_a_lookup_of_a_huge_size_or_no_pixels_is_refused(good_file, tmp_path):
+    """A lookup declared at 16384 px a side with empty members (52 kB of file) made the load
+    take 9 GB; one with no covered pixel loaded and failed later, deep in the resample."""
+    arrays = dict(good_file[1])
+    for name in ("pixel", "face", "bary", "margin_pixel", "margin_nbr", "margin_coef",
+                 "margin_offsets", "settings"):
+        arrays[f"lookup16384_{name}"] = arrays[L + name]
+    meta = json.loads(str(arrays["meta"]))
+    meta["lookup_sizes"] = meta["lookup_sizes"] + [16384]
+    arrays["meta"] = np.array(json.dumps(meta))
+    path = tmp_path / "huge.npz"
+    save_npz(path, arrays)
+    _assert_refused(path, "lookup16384_pixel", "an image size in [1, 4096]")
+    arrays = dict(good_file[1])
+    arrays[L + "pixel"] = arrays[L + "pixel"][:0]
+    arrays[L + "face"] = arrays[L + "face"][:0]
+    arrays[L + "bary"] = arrays[L + "bary"][:0]
+    path = tmp_path / "empty.npz"
+    save_npz(path, arrays)
+    _assert_refused(path, L + "pixel", "covered pixels")
+
+
+def test_a_zip_bomb_template_is_refused_before_it_unpacks(good_file, tmp_path):
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(good_file[0]) as good, \
+            zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for info in good.infolist():
+            if info.filename != "texcoords.npy":
+                zf.writestr(info.filename, good.read(info))
+        with zf.open("texcoords.npy", "w", force_zip64=True) as fh:
+            np.lib.format.write_array_header_2_0(
+                fh, {"descr": "<f4", "fortran_order": False, "shape": (1 << 23, 2)})
+            for _ in range(1 << 6):              # 64 MiB of zeros
+                fh.write(bytes(1 << 20))
+    _assert_refused(path, "texcoords", "zip bomb")
