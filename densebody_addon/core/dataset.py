@@ -50,12 +50,46 @@ def load_dataset(out) -> dict:
                                    f"({exc})") from None
     try:
         data["producer"] = json.loads(str(data["producer"]))
-    except (KeyError, ValueError):
+    except (KeyError, ValueError, RecursionError):
         raise DatasetError(f"{path}: key 'producer': expected the job's JSON record") from None
+    if not isinstance(data["producer"], dict) or not isinstance(
+            data["producer"].get("options", {}), dict):
+        raise DatasetError(f"{path}: key 'producer': expected the job's JSON record (an object "
+                           "with its options), found "
+                           f"{type(data['producer']).__name__}")
+    _check_rows(path, data)
     tpl_path = os.path.join(out, "uv_template.npz")
     if os.path.exists(tpl_path):
         data["template"] = UVTemplate.load(tpl_path)
     return data
+
+
+ROW_KEYS = ("gt2d", "gt3d", "pose", "shape", "imagename", "mapname", "map_offset",
+            "map_scale", "align_rotation", "align_scale", "align_translation", "align_centre",
+            "image", "mesh", "joints")
+ROW_SHAPES = {"gt2d": (14, 2), "gt3d": (14, 3), "pose": (72,), "shape": (10,),
+              "map_offset": (3,), "map_scale": (3,), "align_rotation": (3, 3),
+              "align_scale": (), "align_translation": (3,), "align_centre": (3,)}
+
+
+def _check_rows(path, data) -> None:
+    """One row per frame in every per-frame key, each of its shape: arrays of other lengths
+    would pair one frame's pose with another's joints."""
+    n = len(data["imagename"]) if "imagename" in data else None
+    if n is None:
+        raise DatasetError(f"{path}: key 'imagename': expected the frames' names, found none")
+    for key in ROW_KEYS:
+        if key not in data:
+            continue
+        value = data[key]
+        shape = np.shape(value) if not isinstance(value, (list, tuple)) else (len(value),)
+        if not shape or shape[0] != n:
+            raise DatasetError(f"{path}: key '{key}': expected {n} rows (as 'imagename' has), "
+                               f"found shape {shape}")
+        tail = ROW_SHAPES.get(key)
+        if tail is not None and tuple(shape[1:]) != tail:
+            raise DatasetError(f"{path}: key '{key}': expected shape ({n}, "
+                               f"{', '.join(map(str, tail))}), found {shape}".replace(", )", ")"))
 
 
 class ConvertedRows:

@@ -127,6 +127,8 @@ def read_sidecar(path) -> DecodeParameters:
     except json.JSONDecodeError as exc:
         raise MapFileError(f"{path}: not JSON ({exc.msg} at line {exc.lineno}, column "
                            f"{exc.colno})") from None
+    except RecursionError:
+        raise MapFileError(f"{path}: not JSON of decode parameters (nested too deeply)") from None
     if not isinstance(info, dict):
         raise MapFileError(f"{path}: expected a JSON object with 'offset' and 'scale', found "
                            f"a {type(info).__name__}")

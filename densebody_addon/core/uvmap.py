@@ -414,7 +414,7 @@ class _TemplateFile:
         text = raw.reshape(()).item()
         try:
             meta = json.loads(text.decode("utf-8") if isinstance(text, bytes) else text)
-        except (ValueError, UnicodeDecodeError) as exc:
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
             self.fail("meta", "a JSON object", f"text that is not JSON ({_one_line(exc)})")
         if not isinstance(meta, dict):
             self.fail("meta", "a JSON object", type(meta).__name__)

@@ -212,8 +212,44 @@ def test_a_folder_that_is_no_finished_job(npy_job, tmp_path):
         mapfile.DatasetMaps(tmp_path)
     data["map_scale"] = np.ones((2, 3))
     np.save(tmp_path / "annot_convert.npy", np.array(data, dtype=object), allow_pickle=True)
-    with pytest.raises(MapFileError, match=r"'map_scale' has shape \(2, 3\), expected \(3, 3\)"):
+    with pytest.raises(MapFileError, match=r"key 'map_scale': expected 3 rows \(as 'imagename' "
+                       r"has\), found shape \(2, 3\)"):
         mapfile.DatasetMaps(tmp_path)
+
+
+@pytest.mark.parametrize("change,words", [
+    (lambda d: d.update(producer="[" * 100000 + "]" * 100000), "key 'producer'"),
+    (lambda d: d.update(producer=json.dumps([1, 2])), "key 'producer'"),
+    (lambda d: d.update(producer=json.dumps({"options": [1]})), "key 'producer'"),
+    (lambda d: d.update(pose=d["pose"][:2]), "key 'pose': expected 3 rows"),
+    (lambda d: d.update(gt2d=np.zeros(3)), "key 'gt2d': expected shape (3, 14, 2)"),
+])
+def test_an_annot_convert_that_does_not_hold_together_is_refused(npy_job, tmp_path, change,
+                                                                 words):
+    """annot_convert.npy edited or damaged: a producer record nested past the recursion
+    limit or of the wrong shape (RecursionError, AttributeError), per-frame arrays of other
+    lengths or shapes (read silently, one frame's pose beside another's joints): one
+    DatasetError naming the file and the key."""
+    import shutil
+    from densebody_addon.core import dataset
+    out = tmp_path / "out"
+    shutil.copytree(npy_job, out)
+    data = np.load(out / "annot_convert.npy", allow_pickle=True).item()
+    change(data)
+    np.save(out / "annot_convert.npy", np.array(data, dtype=object), allow_pickle=True)
+    with pytest.raises(dataset.DatasetError) as err:
+        dataset.ConvertedRows(out / "annot_convert.npy")
+    said = str(err.value)
+    assert said.startswith(str(out / "annot_convert.npy")) and words in said, said
+
+
+def test_a_sidecar_nested_too_deeply_is_one_error(tmp_path):
+    from densebody_addon.core import mapfile as mf
+    path = tmp_path / "m.npy"
+    np.save(path, np.zeros((4, 4, 3), np.float32))
+    (tmp_path / "m.npy.json").write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(MapFileError, match="nested too deeply"):
+        mf.read_map(path)
 
 
 def test_densebody_layout_channels_are_put_back_in_xyz_order():
