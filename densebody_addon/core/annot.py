@@ -105,7 +105,9 @@ class AnnotFile:
                 self.fail(key, f"{n} rows (as 'pose' has)", self._dataset(key).shape[0])
         for key in ("height", self.width_key):
             ds = self._dataset(key)
-            if ds.size not in (1, n) or (ds.ndim > 1 and ds.size != n):
+            # one value, or one per row as (N,) or (N, 1): a (2, N / 2) array has N values
+            # that are not the rows'
+            if not (ds.size == 1 or ds.shape in ((n,), (n, 1))):
                 self.fail(key, f"one value or {n} (one per row)", ds.shape)
         for key in REQUIRED + ("height", self.width_key) + (
                 ("center",) if "center" in keys else ()):
@@ -158,7 +160,14 @@ class AnnotFile:
                               f"{os.path.getsize(where)} bytes")
                 start += part
 
+    def _check_range(self, a, b) -> None:
+        if not (isinstance(a, (int, np.integer)) and isinstance(b, (int, np.integer))
+                and 0 <= a <= b <= self.num_rows):
+            raise IndexError(f"{self.path}: rows {a}..{b}: expected a range within "
+                             f"0..{self.num_rows}")
+
     def _read(self, key, a, b):
+        self._check_range(a, b)
         try:
             return self._dataset(key)[a:b]
         except (KeyError, OSError, RuntimeError, ValueError) as exc:
@@ -200,6 +209,7 @@ class AnnotFile:
     def _per_row(self, key, a, b):
         ds = self._dataset(key)
         if ds.size == 1:
+            self._check_range(a, b)
             return np.full(b - a, float(np.asarray(ds[()]).reshape(-1)[0]))
         return np.asarray(self._read(key, a, b), np.float64).reshape(-1)
 

@@ -337,6 +337,26 @@ def test_broken_hdf5_structures_are_one_line(job_inputs, tmp_path, capsys, kind)
     _refused(capsys, in_process_args(job_inputs, path, out), out, str(path))
 
 
+def test_a_height_of_n_values_not_one_per_row_is_refused(job_inputs, tmp_path, capsys):
+    """height as a (2, N / 2) array: N values, none of them a row's own (it passed the
+    check at open and failed in the first chunk with NumPy's broadcast error)."""
+    data = _data(job_inputs, 20)
+    data["height"] = np.full((2, 10), 1000.0)
+    path = annot_at(tmp_path, data)
+    out = tmp_path / "out"
+    _refused(capsys, in_process_args(job_inputs, path, out), out, str(path), "key 'height'",
+             "one value or 20 (one per row)", "(2, 10)")
+
+
+def test_rows_out_of_range_are_an_index_error(job_inputs):
+    with annot.open_annot(job_inputs["annot"]) as a:
+        for lo, hi in ((295, 305), (5, 0), (-1, 3)):
+            with pytest.raises(IndexError, match=f"rows {lo}..{hi}: expected a range within "
+                               "0..300"):
+                a.rows(lo, hi)
+        assert len(a.rows(290, 300)["pose"]) == 10
+
+
 def test_names_that_are_not_strings_are_refused(job_inputs, tmp_path, capsys):
     """An object dataset of int arrays as imagename: each used to become a map named after
     the array's repr ('maps/[ 8  9 10 11].npy')."""
