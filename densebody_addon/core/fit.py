@@ -635,19 +635,17 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     from .posmap import EncodedMaps
     if isinstance(maps, EncodedMaps):
         maps = maps.decode()
-    m = np.asarray(maps, np.float64)
-    if m.ndim == 3:
-        m = m[None]
-    if m.ndim != 4 or m.shape[3] != 3 or m.shape[1] != m.shape[2]:
-        raise ValueError(f"maps have shape {np.shape(maps)}; expected (N, S, S, 3)")
+    m, _ = rs.checked_maps(maps, size)
     size = m.shape[1] if size is None else size
-    if m.shape[1] != size:
-        raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
+    mask = template.lookup(size).mask
+    m, _ = rs.checked_maps(m.astype(np.float64), size, mask)
     if template.num_vertices != model.num_vertices:
         raise ValueError(f"the template has {template.num_vertices} vertices, the model "
                          f"{model.num_vertices}: not the same body")
-    if not np.all(np.isfinite(m)):
-        raise ValueError("maps hold NaN or inf values")
+    flat = np.ptp(m[:, mask], axis=1).max(axis=1) == 0          # (N,): one value everywhere
+    if flat.any():
+        raise ValueError(f"map {int(np.argmax(flat))} holds one value on the whole mask: no "
+                         f"body to fit ({int(flat.sum())} of {len(m)} maps)")
     job = _FitJob(model, template, m, size, per_axis_scale, robust, num_betas, max_iter, init,
                   tol, reuse, coarse, coarse_tol)
     results = _run(job, len(m), workers)

@@ -21,12 +21,12 @@ def resample(template, maps, size: int = None, method: str = "lsq", lam: float =
     maps; see ``UVTemplate.resample`` for the methods and arguments."""
     if isinstance(maps, EncodedMaps):
         maps = maps.decode()
-    m = np.asarray(maps)
-    single = m.ndim == 3
-    m = m[None] if single else m
+    m, single = rs.checked_maps(maps, size)
     size = m.shape[1] if size is None else size
-    if m.shape[1:3] != (size, size):
-        raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
+    # lsq and the fit read the mask's pixels only; bilinear and densebody read their
+    # neighbours off it too
+    m, _ = rs.checked_maps(m, size, template.lookup(size).mask if method in ("lsq", "smpl")
+                           else None, finite=True)
     if method == "lsq":
         out = rs.resample_lsq(template, m, size, lam, iterations)
     elif method == "bilinear":

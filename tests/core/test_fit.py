@@ -15,6 +15,16 @@ def _template(body, size):
 
 
 @pytest.fixture(scope="module")
+def small_template_64(small_body, small_model):
+    """The small body's template at 64 and three posed maps of it (metres)."""
+    t = _template(small_body, 64)
+    rng = np.random.default_rng(5)
+    verts = small_model.forward(rng.normal(size=(3, 72)) * 0.2, rng.normal(size=(3, 10)),
+                                dtype=np.float64).vertices
+    return t, np.ascontiguousarray(t.position_map(verts, 64))
+
+
+@pytest.fixture(scope="module")
 def full_case(full_body):
     """The real-size body at 256, four posed and shaped bodies in image pixels (180 per metre,
     any heading), as --align image gives them."""
@@ -228,3 +238,38 @@ def test_fit_buffers_are_kept_in_the_templates_declared_cache(small_body, small_
         kept.append(t.cache[("fit", 32, 10)][2])
     assert kept[1] is kept[0] and kept[2] is not kept[0]
     assert set(vars(t)) == {f.name for f in dataclasses.fields(t)}
+
+
+@pytest.mark.parametrize("method", ["lsq", "bilinear", "densebody"])
+def test_maps_that_cannot_be_resampled_are_one_value_error(small_template_64, method):
+    """NaN on the mask (one pixel made 88% of lsq's vertices NaN without a word), an empty
+    batch, a map without its channels, four channels (vertices of four coordinates came
+    back): each a ValueError saying what is wrong. NaN off the mask is no matter to lsq."""
+    t, maps = small_template_64
+    size = maps.shape[1]
+    mask = t.lookup(size).mask
+    r, c = np.argwhere(mask)[10]
+    bad = maps.copy()
+    bad[1, r, c, 2] = np.nan
+    said = (rf"1 of its {mask.sum()} pixels on the mask" if method == "lsq" else
+            rf"1 of its {size * size} pixels in all")
+    with pytest.raises(ValueError, match=rf"map 1 holds NaN or inf at {said} \(the first: "
+                       rf"row {r}, column {c}\)"):
+        t.resample(bad, size, method=method)
+    for wrong, said in ((maps[:0], "no maps"), (maps[0, ..., 0], "expected \\(S, S, 3\\)"),
+                        (np.concatenate([maps, maps[..., :1]], axis=3), "three channels")):
+        with pytest.raises(ValueError, match=said):
+            t.resample(wrong, size, method=method)
+    off = maps.copy()
+    off[:, ~mask] = np.nan
+    if method == "lsq":            # it reads the mask's pixels only
+        assert np.isfinite(t.resample(off, size, method=method)).all()
+    else:                          # these read neighbours off the mask too
+        with pytest.raises(ValueError, match="pixels in all"):
+            t.resample(off, size, method=method)
+
+
+def test_a_map_of_one_value_is_no_body_to_fit(small_model, small_template_64):
+    t, maps = small_template_64
+    with pytest.raises(ValueError, match="map 0 holds one value on the whole mask"):
+        fit.fit_maps(small_model, t, np.zeros((1,) + maps.shape[1:]), maps.shape[1])
