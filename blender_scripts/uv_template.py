@@ -73,8 +73,8 @@ def main(argv=None):
     out = args.out or args.template
     if out is None:
         parser.error("--out is required with --mesh")
-    if any(s < 8 or s > 8192 for s in args.size):
-        parser.error("--size must be between 8 and 8192")
+    if any(s < 8 or s > 4096 for s in args.size):
+        parser.error("--size must be between 8 and 4096")
     try:
         import bpy  # noqa: F401
     except ImportError:

@@ -364,8 +364,11 @@ def _cut_short(path) -> str:
         data = head + fh.read()
     at = 2
     while at + 4 <= len(data):
-        if data[at] != 0xFF:
-            return f"not a JPEG file's structure at byte {at}"
+        if data[at] != 0xFF:          # stray bytes before a marker: libjpeg skips them too
+            at = data.find(b"\xff", at)
+            if at < 0:
+                break
+            continue
         marker = data[at + 1]
         if marker == 0xFF:                         # fill byte before a marker
             at += 1

@@ -113,15 +113,18 @@ class AnnotFile:
                 ("center",) if "center" in keys else ()):
             self._check_storage(key, self._dataset(key))
 
-    def _beside(self, name):
-        """A file another file names, as HDF5 finds it: absolute, or beside this file, or
-        in the working folder; None where it is in none."""
+    def _beside(self, name, prefix_variable):
+        """A file a dataset names, where HDF5 looks for it: absolute; else under the folder
+        ``prefix_variable`` names (HDF5_VDS_PREFIX, HDF5_EXTFILE_PREFIX; ``${ORIGIN}``: this
+        file's folder); else, for a virtual dataset's source, beside this file, and for
+        external raw data, in the working folder. None where it is not there."""
         if os.path.isabs(name):
             return name if os.path.isfile(name) else None
-        for where in (os.path.join(os.path.dirname(os.path.abspath(self.path)), name), name):
-            if os.path.isfile(where):
-                return where
-        return None
+        here = os.path.dirname(os.path.abspath(self.path))
+        prefix = os.environ.get(prefix_variable, "").replace("${ORIGIN}", here)
+        where = os.path.join(prefix or (here if prefix_variable == "HDF5_VDS_PREFIX" else
+                                        os.getcwd()), name)
+        return where if os.path.isfile(where) else None
 
     def _check_storage(self, key, ds):
         """A dataset whose values live in other files (a virtual dataset's sources, external
@@ -132,7 +135,7 @@ class AnnotFile:
             for source in ds.virtual_sources():
                 if source.file_name == ".":
                     continue
-                where = self._beside(source.file_name)
+                where = self._beside(source.file_name, "HDF5_VDS_PREFIX")
                 if where is None:
                     self.fail(key, "a virtual dataset whose sources exist",
                               f"its source {source.file_name} missing")
@@ -151,7 +154,7 @@ class AnnotFile:
             for name, offset, size in segments:
                 if start >= need:
                     break
-                where = self._beside(name)
+                where = self._beside(name, "HDF5_EXTFILE_PREFIX")
                 if where is None:
                     self.fail(key, "external raw data files that exist", f"{name} missing")
                 part = min(size, need - start)

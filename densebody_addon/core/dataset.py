@@ -88,8 +88,8 @@ def _check_rows(path, data) -> None:
                                f"found shape {shape}")
         tail = ROW_SHAPES.get(key)
         if tail is not None and tuple(shape[1:]) != tail:
-            raise DatasetError(f"{path}: key '{key}': expected shape ({n}, "
-                               f"{', '.join(map(str, tail))}), found {shape}".replace(", )", ")"))
+            raise DatasetError(f"{path}: key '{key}': expected shape {(n,) + tail}, found "
+                               f"{shape}")
 
 
 class ConvertedRows:

@@ -28,10 +28,10 @@ def temporary_name(path, tmp_dir=None) -> str:
     return os.path.join(head, f".{tail}.{os.getpid()}.part")
 
 
-# a compressed .npz member may unpack to at most this many times its packed size (float
-# arrays deflate to 0.8-0.95 of their size, index arrays to a third; 1 GiB of zeros packs
-# into a kilobyte) once it is larger than BOMB_FLOOR bytes
-BOMB_RATIO, BOMB_FLOOR = 50, 1 << 24
+# a compressed .npz member may unpack to at most this many times its packed size once it is
+# larger than BOMB_FLOOR bytes: float arrays deflate to 0.8-0.95 of their size, a lookup's
+# sorted triangle indices 68-fold at 4096 px; zeros deflate a thousandfold (bzip2: far more)
+BOMB_RATIO, BOMB_FLOOR = 200, 1 << 24
 
 
 def zip_bomb(info: zipfile.ZipInfo) -> str:

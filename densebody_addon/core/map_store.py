@@ -59,8 +59,10 @@ class MapStore:
                 self._fail("maps", f"maps of 1 to {MAX_SIZE} pixels a side", maps.shape)
             self.dtype = maps.dtype
             self.encoding = str(fh.attrs.get("encoding", ""))
+            if self.dtype.name not in ("uint8", "uint16", "float16", "float32"):
+                self._fail("maps", "uint8, uint16, float16 or float32 maps", self.dtype)
             self.levels = self._levels(fh)
-            if self.dtype.kind not in "uf" or (self.dtype.kind == "u" and self.levels != float(
+            if (self.dtype.kind == "u" and self.levels != float(
                     np.iinfo(self.dtype).max)) or (self.dtype.kind == "f" and self.levels != 1):
                 raise MapStoreError(f"{self.path}: attribute 'levels': expected the levels of "
                                     f"the maps' {self.dtype} (255 for uint8, 65535 for uint16, "

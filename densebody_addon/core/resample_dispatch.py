@@ -23,10 +23,8 @@ def resample(template, maps, size: int = None, method: str = "lsq", lam: float =
         maps = maps.decode()
     m, single = rs.checked_maps(maps, size)
     size = m.shape[1] if size is None else size
-    # lsq and the fit read the mask's pixels only; bilinear and densebody read their
-    # neighbours off it too
-    m, _ = rs.checked_maps(m, size, template.lookup(size).mask if method in ("lsq", "smpl")
-                           else None, finite=True)
+    if method in ("lsq", "smpl"):      # they read the mask's pixels: those must be finite
+        m, _ = rs.checked_maps(m, size, template.lookup(size).mask)
     if method == "lsq":
         out = rs.resample_lsq(template, m, size, lam, iterations)
     elif method == "bilinear":
@@ -42,4 +40,13 @@ def resample(template, maps, size: int = None, method: str = "lsq", lam: float =
                                     template.vt_to_v, template.num_vertices)
     else:
         raise ValueError(f"unknown method {method!r} (one of {rs.METHODS})")
+    if method in ("bilinear", "densebody"):
+        # they read a few pixels around each UV vertex, on the mask or beside it: NaN or inf
+        # in those (a NaN background beside a chart) comes through as vertices of NaN
+        bad = ~np.isfinite(out).all(axis=2)                      # (N, V)
+        if bad.any():
+            k = int(np.argmax(bad.any(axis=1)))
+            raise ValueError(f"map {k}: NaN or inf among the pixels {method} reads, at "
+                             f"{int(bad[k].sum())} of its {bad.shape[1]} vertices; "
+                             f"{int(bad.any(axis=1).sum())} of {len(out)} maps")
     return out[0] if single else out

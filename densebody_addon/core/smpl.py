@@ -31,8 +31,9 @@ COCOPLUS_NAMES = LSP_NAMES + ("Nose", "L_Eye", "R_Eye", "L_Ear", "R_Ear")
 NPZ_FORMAT = "densebody-smpl-1"
 _ROW_SUM_TOL = 1e-2
 # the largest magnitude a real model file's arrays hold, with a wide margin: SMPL's rest body
-# lies within 1.5 m of its origin, its directions and regressor weights within +-1
-_VALUE_MAX = {"v_template": 100.0, "shapedirs": 100.0, "posedirs": 100.0,
+# lies within 1.5 m of its origin (1,500 in millimetres), its directions and regressor weights
+# within +-1 (+-1,000 in millimetres)
+_VALUE_MAX = {"v_template": 1e4, "shapedirs": 1e4, "posedirs": 1e4,
               "J_regressor": 100.0, "weights": 100.0, "cocoplus_regressor": 100.0}
 
 
@@ -116,12 +117,13 @@ class _Checker:
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             self.fail(key, "finite values", f"{int(np.sum(~np.isfinite(arr)))} NaN/inf entries")
         if key in _VALUE_MAX and arr.size:
-            # a body in metres near the origin; far beyond that, float32 (the LBS buffers)
-            # loses the body to rounding or overflows, and no real model file holds it
+            # a body near the origin in metres, centimetres or millimetres; far beyond that,
+            # float32 (the LBS buffers) loses the body to rounding or overflows, and no real
+            # model file holds it
             biggest = float(np.max(np.abs(arr)))
             if biggest > _VALUE_MAX[key]:
-                self.fail(key, f"values within +-{_VALUE_MAX[key]:g} (a body in metres)",
-                          f"{biggest:.4g}")
+                self.fail(key, f"values within +-{_VALUE_MAX[key]:g} (a body in metres, "
+                          "centimetres or millimetres, near its origin)", f"{biggest:.4g}")
         return arr
 
     def matrix(self, key, rows, cols, required=True):
@@ -153,17 +155,27 @@ class _Checker:
                       f"({len(bad)} such rows)")
 
 
-def _small_nesting(check: _Checker, key, value, budget: int = 10 ** 6) -> None:
-    """A list (not an array) read as an array: at most ``budget`` items in all, counted
-    without building it (lists that hold one list twice, 30 deep, are 2^30 numbers)."""
-    stack, seen = [value], 0
+def _small_nesting(check: _Checker, key, value, budget: int = 10 ** 8) -> None:
+    """A list (not an array) read as an array: at most ``budget`` numbers in all, counted
+    without building it and each shared list once (lists that hold one list twice, 30 deep,
+    are 2^30 numbers in 31 lists)."""
+    count, opened, stack = {}, set(), [(value, False)]
     while stack:
-        item = stack.pop()
-        if isinstance(item, (list, tuple)):
-            seen += len(item)
-            if seen > budget:
-                check.fail(key, f"an array of at most {budget:,} numbers", "a list of more")
-            stack.extend(item)
+        node, children_done = stack.pop()
+        if id(node) in count:
+            continue
+        if not children_done:
+            if id(node) in opened:        # a list that holds itself
+                check.fail(key, "an array", "a list that holds itself")
+            opened.add(id(node))
+            stack.append((node, True))
+            stack.extend((c, False) for c in node
+                         if isinstance(c, (list, tuple)) and id(c) not in count)
+            continue
+        count[id(node)] = sum(count.get(id(c), 1) if isinstance(c, (list, tuple)) else 1
+                              for c in node)
+        if count[id(node)] > budget:
+            check.fail(key, f"an array of at most {budget:,} numbers", "a list of more")
 
 
 def _parents_from_kintree(check: _Checker, num_joints: int) -> np.ndarray:

@@ -107,8 +107,9 @@ class JobOptions:
                     or any(ch in value for ch in "/\\\x00") or len(value.encode()) > 100):
                 raise JobError(f"--{flag}: expected a plain file name (no '/', at most 100 "
                                f"bytes), found {value!r}")
-        if not isinstance(self.size, int) or not 8 <= self.size <= 8192:
-            raise JobError(f"--size: expected 8..8192, found {self.size}")
+        if not isinstance(self.size, int) or not 8 <= self.size <= 4096:
+            # 4096: what a template's and a store's loaders take (uvmap, map_store)
+            raise JobError(f"--size: expected 8..4096, found {self.size}")
         if self.limit is not None and (not isinstance(self.limit, int) or self.limit < 1):
             raise JobError(f"--limit: expected a positive number of rows, found {self.limit}")
         if not isinstance(self.crop_margin, int) or not 0 <= self.crop_margin <= 100000:
@@ -207,6 +208,12 @@ def image_name(imagename: str, options: JobOptions = None) -> str:
                           normalise_name(imagename))
 
 
+# the case folding every case-insensitive file system does alike: ASCII letters (beyond them
+# they differ: NTFS's and APFS's tables are not Unicode's full folding, which makes 'strasse'
+# of 'straße')
+_ASCII_LOWER = str.maketrans("ABCDEFGHIJKLMNOPQRSTUVWXYZ", "abcdefghijklmnopqrstuvwxyz")
+
+
 def case_insensitive(folder) -> bool:
     """Whether the file system where ``folder`` is (or, not made yet, would be: its nearest
     existing ancestor) takes two names that differ only in case for one file, as macOS' and
@@ -294,7 +301,7 @@ class NameChecker:
                                "temporary names)")
             if len(os.path.join(self.out, rel).encode("utf-8")) > PATH_MAX - 64:
                 self._fail(row, name, f"a path over {PATH_MAX - 64} bytes under {self.out}")
-            key = rel.casefold() if self.fold_case else rel
+            key = rel.translate(_ASCII_LOWER) if self.fold_case else rel
             if key in self.files:
                 if self.spelled.get(key, rel) != rel:
                     raise JobError(

@@ -215,8 +215,8 @@ def test_a_frame_cut_short_skips_its_row(job_inputs, small_model, tmp_path, ext)
     """--images with one frame file cut short at 60% of its bytes (a copy broken off):
     Blender's loader decodes what is there and fills the rest, so its crop would be part
     grey; the row is skipped with its reason instead. The other frames, a JPEG with bytes
-    after its end-of-image marker and a PNG with bytes after IEND among them, are whole and
-    kept. Frames written by OpenCV, the way a dataset's frames are extracted."""
+    after its end-of-image marker and a PNG with bytes after IEND among them, and a JPEG
+    with a stray byte between two segments (which libjpeg skips), are whole and kept. Frames written by OpenCV, the way a dataset's frames are extracted."""
     cv2 = pytest.importorskip("cv2")
     from densebody_addon.core import annot, synthetic
     from densebody_addon.job import frames as frames_mod
@@ -234,6 +234,9 @@ def test_a_frame_cut_short_skips_its_row(job_inputs, small_model, tmp_path, ext)
             blob = blob[:int(len(blob) * 0.6)]
         if k == 4:
             blob += b"\xff\xd8 a camera's trailer \x00" * 4
+        if k == 5 and ext == ".jpg":   # a stray byte between two segments: libjpeg skips it
+            at = 4 + int.from_bytes(blob[4:6], "big")
+            blob = blob[:at] + b"\x00" + blob[at:]
         (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_bytes(blob)
     out = tmp_path / "out"
@@ -245,7 +248,7 @@ def test_a_frame_cut_short_skips_its_row(job_inputs, small_model, tmp_path, ext)
     skipped = {s["row"]: s["reason"] for s in report.get("skipped_rows", [])}
     assert skipped == {2: frames_mod.SKIP_REASONS[frames_mod.UNREADABLE_FRAME]}, skipped
     assert not (out / "images" / names[2]).exists()
-    assert (out / "images" / names[4]).exists()
+    assert (out / "images" / names[4]).exists() and (out / "images" / names[5]).exists()
 
 
 def test_a_frame_that_does_not_decode_skips_its_row_not_the_job(job_inputs, small_model,

@@ -1058,7 +1058,7 @@ def test_bodies_without_alignment_are_the_models_own(job_inputs, small_model):
 
 
 @pytest.mark.parametrize("change, ok", [
-    ({"size": 8}, True), ({"size": 7}, False), ({"size": 8192}, True), ({"size": 8193}, False),
+    ({"size": 8}, True), ({"size": 7}, False), ({"size": 4096}, True), ({"size": 4097}, False),
     ({"limit": 1}, True), ({"limit": 0}, False),
     ({"crop_margin": 0}, True), ({"crop_margin": 100000}, True),
     ({"crop_margin": 100001}, False), ({"crop_margin": -1}, False),

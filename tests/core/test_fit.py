@@ -251,10 +251,10 @@ def test_maps_that_cannot_be_resampled_are_one_value_error(small_template_64, me
     r, c = np.argwhere(mask)[10]
     bad = maps.copy()
     bad[1, r, c, 2] = np.nan
-    said = (rf"1 of its {mask.sum()} pixels on the mask" if method == "lsq" else
-            rf"1 of its {size * size} pixels in all")
-    with pytest.raises(ValueError, match=rf"map 1 holds NaN or inf at {said} \(the first: "
-                       rf"row {r}, column {c}\)"):
+    said = (rf"map 1 holds NaN or inf at 1 of its {mask.sum()} pixels on the mask \(the "
+            rf"first: row {r}, column {c}\)" if method == "lsq" else
+            rf"map 1: NaN or inf among the pixels {method} reads")
+    with pytest.raises(ValueError, match=said):
         t.resample(bad, size, method=method)
     for wrong, said in ((maps[:0], "no maps"), (maps[0, ..., 0], "expected \\(S, S, 3\\)"),
                         (np.concatenate([maps, maps[..., :1]], axis=3), "three channels")):
@@ -264,9 +264,26 @@ def test_maps_that_cannot_be_resampled_are_one_value_error(small_template_64, me
     off[:, ~mask] = np.nan
     if method == "lsq":            # it reads the mask's pixels only
         assert np.isfinite(t.resample(off, size, method=method)).all()
-    else:                          # these read neighbours off the mask too
-        with pytest.raises(ValueError, match="pixels in all"):
+    else:                          # these read some beside it too: as many as come out NaN
+        with pytest.raises(ValueError, match=f"NaN or inf among the pixels {method} reads"):
             t.resample(off, size, method=method)
+        if method == "bilinear":   # NaN far from every chart: no matter to it (densebody's
+            far = maps.copy()      # search for a filled block can reach that far)
+            far[:, ~_near(mask, 8)] = np.nan
+            assert np.isfinite(t.resample(far, size, method=method)).all()
+
+
+def _near(mask, pixels):
+    """``mask`` grown by ``pixels`` in every direction."""
+    grown = mask.copy()
+    for _ in range(pixels):
+        g = grown.copy()
+        g[1:] |= grown[:-1]
+        g[:-1] |= grown[1:]
+        g[:, 1:] |= grown[:, :-1]
+        g[:, :-1] |= grown[:, 1:]
+        grown = g
+    return grown
 
 
 def test_a_map_of_one_value_is_no_body_to_fit(small_model, small_template_64):

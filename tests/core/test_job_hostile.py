@@ -82,6 +82,11 @@ def test_names_differing_only_in_case_on_a_case_insensitive_disk(job_inputs, tmp
         assert code == 0, lines
         names = sorted(os.listdir(os.path.join(out, "maps", "s1")))
         assert names == ["a.npy", "b.npy"]
+        # beyond ASCII the file systems' foldings differ from Unicode's full one: 'straße'
+        # and 'strasse' are two files on NTFS and APFS, and stay two rows here
+        checker = job_options.NameChecker(out, job_options.JobOptions(format="npy"), "A.h5")
+        checker.add(0, "S1/straße.jpg")
+        checker.add(1, "S1/strasse.jpg")
         assert job_options.case_insensitive(out)            # by the names now in it
 
 
@@ -278,8 +283,8 @@ def _pose_elsewhere(path, data, tmp_path, kind):
         else:
             raw = pose.tobytes()
             (tmp_path / "pose.bin").write_bytes(raw[:len(raw) // 2] if "short" in kind else raw)
-            fh.create_dataset("pose", pose.shape, "f8",
-                              external=[(str(tmp_path / "pose.bin"), 0, len(raw))])
+            name = "pose.bin" if "relative" in kind else str(tmp_path / "pose.bin")
+            fh.create_dataset("pose", pose.shape, "f8", external=[(name, 0, len(raw))])
     if "missing file" in kind:
         os.remove(tmp_path / ("pose.h5" if kind.startswith("virtual") else "pose.bin"))
 
@@ -289,12 +294,17 @@ def _pose_elsewhere(path, data, tmp_path, kind):
     ("virtual, missing dataset", ["key 'pose'", "no dataset 'pose' in"]),
     ("external, missing file", ["key 'pose'", "external raw data files that exist"]),
     ("external, short file", ["key 'pose'", "external raw data of", "bytes"]),
+    # HDF5 looks for a relative name in the working folder, not beside the file: there it is
+    # not, and reading it would fail mid-run
+    ("external, relative name beside the file", ["key 'pose'",
+                                                 "external raw data files that exist"]),
 ])
 def test_annot_values_in_other_files_must_be_there_whole(job_inputs, tmp_path, capsys, kind,
                                                          words):
     """HDF5 reads a virtual dataset's missing source as its fill value and a short external
     raw file as zeros, without a word: every row's pose was zero (the rest pose), a silently
-    wrong dataset. Refused before any work; whole ones run (last case)."""
+    wrong dataset. Refused before any work (whole ones run: the next test)."""
+    assert os.getcwd() != str(tmp_path)
     data = _data(job_inputs, 20)
     path = tmp_path / "annot.h5"
     _pose_elsewhere(path, data, tmp_path, kind)
@@ -428,7 +438,7 @@ def test_a_bad_job_json_is_one_line_for_a_run_and_a_merge(job_inputs, tmp_path, 
 def test_a_uv_template_found_in_out_is_replaced_by_the_jobs(job_inputs, small_body, tmp_path,
                                                            capsys):
     """OUT/uv_template.npz is the template the maps were made with: one found in a new OUT
-    (another body's, left by hand) used to be kept; it is written over with the job's, and
+    (another template, left by hand) used to be kept; it is written over with the job's, and
     the run ends with a clean run's bytes."""
     clean, out = tmp_path / "clean", tmp_path / "out"
     assert run_main(capsys, *job_args(job_inputs, clean, "--workers", "0"))[0] == 0

@@ -57,11 +57,11 @@ def _good(body):
     ("kintree_table", lambda a: _set(a, (0, 3), 6), "key 'kintree_table': expected a tree"),
     ("f", lambda a: a + 10 ** 6, "key 'f': expected vertex indices"),
     # finite in float64, past float32's range: the LBS buffers would overflow
-    ("v_template", lambda a: a * 1e39, "key 'v_template': expected values within +-100"),
+    ("v_template", lambda a: a * 1e39, "key 'v_template': expected values within +-10000"),
     # a body 1e8 m from its origin: float32 keeps nothing of its shape
-    ("v_template", lambda a: a + 1e8, "key 'v_template': expected values within +-100"),
-    ("shapedirs", lambda a: _set(a, (3, 1, 2), 5e3), "key 'shapedirs': expected values within"),
-    ("posedirs", lambda a: _set(a, (3, 1, 2), -5e3), "key 'posedirs': expected values within"),
+    ("v_template", lambda a: a + 1e8, "key 'v_template': expected values within +-10000"),
+    ("shapedirs", lambda a: _set(a, (3, 1, 2), 5e4), "key 'shapedirs': expected values within"),
+    ("posedirs", lambda a: _set(a, (3, 1, 2), -5e4), "key 'posedirs': expected values within"),
 ])
 def test_bad_model_files_name_file_key_and_problem(tmp_path, small_body, key, change, expect):
     data = _good(small_body)
@@ -143,7 +143,7 @@ def test_a_pickle_of_shared_lists_loads_in_linear_time(tmp_path):
     start = time.perf_counter()
     with pytest.raises(smpl.ModelFileError) as err:
         smpl.load_model(path)
-    assert "key 'v_template': expected an array of at most 1,000,000 numbers" in str(err.value)
+    assert "key 'v_template': expected an array of at most 100,000,000 numbers" in str(err.value)
     assert time.perf_counter() - start < 10
 
 
