@@ -47,9 +47,10 @@ def set_threads(count: int) -> int:
 
 
 def get_threads() -> int | None:
-    """The thread count of the first loaded OpenBLAS (None where there is none)."""
+    """The thread count of the first loaded OpenBLAS or MKL (None where there is none)."""
     for func in _entry_points(("openblas_get_num_threads64_", "scipy_openblas_get_num_threads64_",
-                               "openblas_get_num_threads", "scipy_openblas_get_num_threads")):
+                               "openblas_get_num_threads", "scipy_openblas_get_num_threads",
+                               "MKL_Get_Max_Threads")):
         return int(func())
     return None
 

@@ -537,9 +537,14 @@ class _TemplateFile:
         """Each covered pixel's weights, applied to its triangle's UV corners, give its centre
         (:func:`.pixels.uv_to_pixel`): a lookup that points pixels at other triangles spreads
         the map across the wrong part of the body."""
-        corners = np.asarray(texcoords, np.float64)[np.asarray(vt_faces)[face]]   # (n, 3, 2)
-        at = uv_to_pixel(np.einsum("pk,pkd->pd", np.asarray(bary, np.float64), corners), size)
-        off = np.abs(at - np.stack(np.divmod(pixel, size), axis=1)).max(axis=1)
+        tc, vtf = np.asarray(texcoords, np.float64), np.asarray(vt_faces)
+        off = np.empty(len(pixel))
+        for a in range(0, len(pixel), 1 << 18):      # a block at a time: 4096 px is 10 M pixels
+            b = min(a + (1 << 18), len(pixel))
+            corners = tc[vtf[face[a:b]]]                                     # (k, 3, 2)
+            at = uv_to_pixel(np.einsum("pk,pkd->pd", np.asarray(bary[a:b], np.float64),
+                                       corners), size)
+            off[a:b] = np.abs(at - np.stack(np.divmod(pixel[a:b], size), axis=1)).max(axis=1)
         worst = int(np.argmax(off))
         if off[worst] > _CENTRE_TOL:
             self.fail(key("face"), "triangles and weights that give each pixel's centre",
