@@ -73,8 +73,9 @@ def main(argv=None):
     out = args.out or args.template
     if out is None:
         parser.error("--out is required with --mesh")
-    if any(s < 8 or s > 4096 for s in args.size):
-        parser.error("--size must be between 8 and 4096")
+    from densebody_addon.core.posmap import MAX_SIZE
+    if any(s < 8 or s > MAX_SIZE for s in args.size):
+        parser.error(f"--size must be between 8 and {MAX_SIZE}")
     try:
         import bpy  # noqa: F401
     except ImportError:

@@ -13,7 +13,8 @@ import zipfile
 
 import numpy as np
 
-__all__ = ["zip_bomb", "save_npz", "save_npy", "save_json", "save_text", "temporary_name", "file_sha256"]
+__all__ = ["zip_bomb", "save_npz", "save_npy", "save_json", "save_text", "temporary_name",
+           "file_sha256"]
 
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 

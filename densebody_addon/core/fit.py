@@ -638,7 +638,8 @@ def fit_maps(model, template, maps, size=None, per_axis_scale=False, robust=None
     m, _ = rs.checked_maps(maps, size)
     size = m.shape[1] if size is None else size
     mask = template.lookup(size).mask
-    m, _ = rs.checked_maps(m.astype(np.float64), size, mask)
+    m = m.astype(np.float64)
+    rs.check_finite_on(m, mask)
     if template.num_vertices != model.num_vertices:
         raise ValueError(f"the template has {template.num_vertices} vertices, the model "
                          f"{model.num_vertices}: not the same body")

@@ -24,11 +24,12 @@ import os
 
 import numpy as np
 
+from .posmap import MAX_SIZE
+
 __all__ = ["MapStore", "MapStoreError", "STORE_NAME"]
 
 STORE_NAME = "maps.h5"
 STORE_VERSION = "densebody-maps-1"
-MAX_SIZE = 4096       # pixels a side: a map of the mask's size is read whole (DenseBody: 256)
 
 
 class MapStoreError(ValueError):

@@ -20,9 +20,12 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["Lookup", "MissingLookupError", "rasterized_lookup", "coverage_from_bake", "margin_passes", "gather",
-           "pixel_rows", "EncodedMaps", "encode", "MARGIN_MODES"]
+           "pixel_rows", "EncodedMaps", "encode", "MARGIN_MODES", "MAX_SIZE"]
 
 MARGIN_MODES = ("extend", "densebody")
+# the largest map (and lookup) side anything here makes or reads: a lookup's checks and a
+# store's mask hold a few arrays of size^2 (DenseBody's maps: 256)
+MAX_SIZE = 4096
 _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
 
 

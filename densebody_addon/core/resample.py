@@ -23,16 +23,14 @@ import numpy as np
 from .pixels import uv_to_pixel
 from .posmap import Lookup, pixel_rows
 
-__all__ = ["checked_maps", "LeastSquaresResampler", "resample_bilinear", "resample_densebody",
-           "least_squares", "resample_lsq", "lam_for_noise", "METHODS", "EXACT_LAM"]
+__all__ = ["checked_maps", "check_finite_on", "LeastSquaresResampler", "resample_bilinear",
+           "resample_densebody", "least_squares", "resample_lsq", "lam_for_noise", "METHODS", "EXACT_LAM"]
 
 
-def checked_maps(maps, size=None, mask=None, finite=False):
+def checked_maps(maps, size=None):
     """(maps (N, S, S, 3), whether one map (S, S, 3) was given) of position maps as given,
-    checked: numbers, three channels, square, at least one, of ``size``, and finite on
-    ``mask`` ((S, S) bool; off it a map may hold anything), or everywhere with ``finite``.
-    A ValueError says what is wrong; NaN on the mask would otherwise spread through every
-    solve into most vertices."""
+    checked: numbers, three channels, square, at least one, of ``size``. A ValueError says
+    what is wrong."""
     m = np.asarray(maps)
     if m.dtype.kind not in "biuf":
         raise ValueError(f"maps of dtype {m.dtype}: expected numbers")
@@ -46,19 +44,22 @@ def checked_maps(maps, size=None, mask=None, finite=False):
     size = m.shape[1] if size is None else size
     if m.shape[1:3] != (size, size):
         raise ValueError(f"maps are {m.shape[1]}x{m.shape[2]}, expected {size}x{size}")
-    if finite and mask is None:
-        mask = np.ones(m.shape[1:3], bool)
-    if mask is not None and m.dtype.kind == "f":
-        bad = ~np.isfinite(m).all(axis=3) & mask                 # (N, S, S)
-        if bad.any():
-            per_map = bad.reshape(len(m), -1).sum(axis=1)
-            k = int(np.argmax(per_map > 0))
-            r, c = (int(x) for x in np.argwhere(bad[k])[0])
-            raise ValueError(f"map {k} holds NaN or inf at {int(per_map[k])} of its "
-                             f"{int(mask.sum())} pixels "
-                             f"{'on the mask' if not mask.all() else 'in all'} (the first: row {r}, "
-                             f"column {c}); {int(np.count_nonzero(per_map))} of {len(m)} maps do")
     return m, single
+
+
+def check_finite_on(maps, mask) -> None:
+    """A ValueError unless maps (N, S, S, 3) are finite on ``mask`` (S, S) (off it a map may
+    hold anything): NaN on the mask spreads through every solve into most vertices."""
+    if maps.dtype.kind != "f":
+        return
+    bad = ~np.isfinite(maps).all(axis=3) & mask                  # (N, S, S)
+    if bad.any():
+        per_map = bad.reshape(len(maps), -1).sum(axis=1)
+        k = int(np.argmax(per_map > 0))
+        r, c = (int(x) for x in np.argwhere(bad[k])[0])
+        raise ValueError(f"map {k} holds NaN or inf at {int(per_map[k])} of its "
+                         f"{int(mask.sum())} pixels on the mask (the first: row {r}, column "
+                         f"{c}); {int(np.count_nonzero(per_map))} of {len(maps)} maps do")
 
 
 METHODS = ("lsq", "bilinear", "densebody", "smpl")

@@ -23,8 +23,8 @@ def resample(template, maps, size: int = None, method: str = "lsq", lam: float =
         maps = maps.decode()
     m, single = rs.checked_maps(maps, size)
     size = m.shape[1] if size is None else size
-    if method in ("lsq", "smpl"):      # they read the mask's pixels: those must be finite
-        m, _ = rs.checked_maps(m, size, template.lookup(size).mask)
+    if method == "lsq":                # it reads the mask's pixels: those must be finite (the
+        rs.check_finite_on(m, template.lookup(size).mask)      # fit checks its own)
     if method == "lsq":
         out = rs.resample_lsq(template, m, size, lam, iterations)
     elif method == "bilinear":

@@ -44,8 +44,8 @@ import numpy as np
 from .align import fit_similarity
 from .files import save_npz, zip_bomb
 from .pixels import uv_to_pixel
-from .posmap import (MARGIN_MODES, Lookup, MissingLookupError, encode, gather, image_rows,
-                     margin_passes)
+from .posmap import (MARGIN_MODES, MAX_SIZE, Lookup, MissingLookupError, encode, gather,
+                     image_rows, margin_passes)
 from .raster import rasterize
 
 __all__ = ["CONVENTION_VERSION", "TemplateError", "UVTemplate", "build_template",
@@ -274,7 +274,6 @@ _LOOKUP_MEMBERS = ("pixel", "face", "bary", "margin_pixel", "margin_nbr", "margi
 _WEIGHT_TOL = 1e-3   # barycentric weights / margin coefficients: sum to 1 within this
 _CENTRE_TOL = 0.05   # px: a covered pixel's weights give its centre within this (Cycles'
                      # baked weights: 0.002 px, the rasterizer's: 1e-5)
-_MAX_SIZE = 1 << 12   # a lookup's image size: its checks hold a few arrays of size^2 (DenseBody: 256)
 
 
 def _where(flat: int, shape) -> str:
@@ -451,8 +450,8 @@ class _TemplateFile:
             self.fail("meta", "lookup_sizes, a list of integers", repr(listed))
         sizes |= set(listed)
         for size in sizes:
-            if not 1 <= size <= _MAX_SIZE:
-                self.fail(f"lookup{size}_pixel", f"an image size in [1, {_MAX_SIZE}]", size)
+            if not 1 <= size <= MAX_SIZE:
+                self.fail(f"lookup{size}_pixel", f"an image size in [1, {MAX_SIZE}]", size)
         return sorted(sizes)
 
     def lookup(self, size: int, num_faces: int, texcoords=None, vt_faces=None) -> Lookup:

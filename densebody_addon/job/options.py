@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import posixpath
+import string
 from dataclasses import asdict, dataclass, field
 
 __all__ = ["JobError", "JobOptions", "JOB_FORMAT", "FORMAT_EXT", "CHUNK", "chunks_of",
@@ -107,9 +108,9 @@ class JobOptions:
                     or any(ch in value for ch in "/\\\x00") or len(value.encode()) > 100):
                 raise JobError(f"--{flag}: expected a plain file name (no '/', at most 100 "
                                f"bytes), found {value!r}")
-        if not isinstance(self.size, int) or not 8 <= self.size <= 4096:
-            # 4096: what a template's and a store's loaders take (uvmap, map_store)
-            raise JobError(f"--size: expected 8..4096, found {self.size}")
+        from ..core.posmap import MAX_SIZE       # what the template's and store's loaders take
+        if not isinstance(self.size, int) or not 8 <= self.size <= MAX_SIZE:
+            raise JobError(f"--size: expected 8..{MAX_SIZE}, found {self.size}")
         if self.limit is not None and (not isinstance(self.limit, int) or self.limit < 1):
             raise JobError(f"--limit: expected a positive number of rows, found {self.limit}")
         if not isinstance(self.crop_margin, int) or not 0 <= self.crop_margin <= 100000:
@@ -211,7 +212,7 @@ def image_name(imagename: str, options: JobOptions = None) -> str:
 # the case folding every case-insensitive file system does alike: ASCII letters (beyond them
 # they differ: NTFS's and APFS's tables are not Unicode's full folding, which makes 'strasse'
 # of 'straße')
-_ASCII_LOWER = str.maketrans("ABCDEFGHIJKLMNOPQRSTUVWXYZ", "abcdefghijklmnopqrstuvwxyz")
+_ASCII_LOWER = str.maketrans(string.ascii_uppercase, string.ascii_lowercase)
 
 
 def case_insensitive(folder) -> bool:
